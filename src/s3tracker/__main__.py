@@ -1,0 +1,3 @@
+from s3tracker.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Reading and writing video, datasets (STIR, SurgT), queries, and the synthetic benchmark."""

@@ -1,0 +1,107 @@
+"""The one interface every tracker implements.
+
+A tracker is fed frames in order and returns, for frame t as soon as it arrives, the
+positions and visibility of all queries:
+
+    session = tracker.online(queries)          # queries (N, 3) float: t, x, y (pixels)
+    for frame in video:                        # frame (H, W, 3) uint8 RGB
+        xy, visible = session.step(frame)      # (N, 2) float32 pixels, (N,) bool
+
+A query joins at its own frame t_k: before it, its row repeats the query position with
+visible False; at t_k it is exactly the query position, visible True. `Tracker.track`
+runs a whole video through the same path and times every frame.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+from tqdm import tqdm
+
+
+@dataclass
+class TrackResult:
+    """tracks (T, N, 2) float32 pixels; visible (T, N) bool; latency_ms (T,) float64."""
+
+    tracks: np.ndarray
+    visible: np.ndarray
+    latency_ms: np.ndarray
+
+
+class OnlineSession(ABC):
+    """Streaming state for one set of queries. Subclasses implement `_advance` (move the
+    points that have started onto the new frame) and `_join` (start new points)."""
+
+    def __init__(self, queries: np.ndarray):
+        queries = np.asarray(queries, dtype=np.float64).reshape(-1, 3)
+        self.queries = queries
+        self.query_t = np.round(queries[:, 0]).astype(np.int64)
+        self.xy = queries[:, 1:3].astype(np.float32).copy()        # (N, 2) current positions
+        self.visible = np.zeros(len(queries), dtype=bool)          # (N,) current visibility
+        self.started = np.zeros(len(queries), dtype=bool)          # (N,) joined already
+        self.t = 0                                                 # index of the next frame
+
+    def step(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """frame (H, W, 3) uint8 RGB -> (xy (N, 2) float32 pixels, visible (N,) bool)."""
+        if self.t > 0 and self.started.any():
+            self._advance(frame)
+        else:
+            self._observe(frame)
+        joining = self.query_t == self.t
+        if joining.any():
+            self.xy[joining] = self.queries[joining, 1:3]
+            self.visible[joining] = True
+            self._join(frame, joining)
+            self.started |= joining
+        self.t += 1
+        return self.xy.copy(), self.visible & self.started
+
+    @abstractmethod
+    def _advance(self, frame: np.ndarray) -> None:
+        """Update self.xy / self.visible for the points in self.started from the new frame
+        (and remember whatever the next step needs)."""
+
+    def _observe(self, frame: np.ndarray) -> None:
+        """Remember a frame on which no point moves (the first, or before any query)."""
+        self._advance(frame)
+
+    def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
+        """Start the points in the (N,) mask `joining` at their query positions."""
+
+
+class Tracker(ABC):
+    """A point tracker: a factory of online sessions."""
+
+    name: str = "tracker"
+
+    @abstractmethod
+    def online(self, queries: np.ndarray) -> OnlineSession:
+        """Start tracking queries (N, 3) (t, x, y) on a stream of frames."""
+
+    def track(self, frames: Iterable[np.ndarray], queries: np.ndarray, progress: bool = False,
+              total: int | None = None) -> TrackResult:
+        """Track queries (N, 3) through all frames; the latency of each step is recorded."""
+        session = self.online(queries)
+        tracks, visible, latency = [], [], []
+        for frame in tqdm(frames, total=total, disable=not progress, desc=f"track[{self.name}]",
+                          unit="frame", leave=False):
+            t0 = time.perf_counter()
+            xy, vis = session.step(frame)
+            latency.append((time.perf_counter() - t0) * 1000.0)
+            tracks.append(xy)
+            visible.append(vis)
+        n = len(np.asarray(queries).reshape(-1, 3))
+        return TrackResult(
+            tracks=np.stack(tracks).astype(np.float32) if tracks else np.zeros((0, n, 2), np.float32),
+            visible=np.stack(visible) if visible else np.zeros((0, n), bool),
+            latency_ms=np.asarray(latency, dtype=np.float64),
+        )
+
+
+def inside(xy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(N, 2) pixel positions -> (N,) bool, True where the point lies in the frame."""
+    return (xy[:, 0] >= 0) & (xy[:, 0] <= width - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= height - 1)
