@@ -135,6 +135,12 @@ class Video:
                 raise InputError(f"cannot decode video {self.path}: {exc.__class__.__name__}") from None
             warnings.warn(f"{self.path}: decoding stopped after {n} frames ({exc.__class__.__name__}); "
                           "using the frames that decoded")
+            return
+        # Threaded decoding can end early on a truncated file without raising.
+        expected = getattr(self, "num_frames", 0)
+        if 0 < n < expected:
+            warnings.warn(f"{self.path}: decoding stopped after {n} of {expected} frames "
+                          "(truncated or corrupt file?); using the frames that decoded")
 
 
 def open_video(path: str | Path) -> Video:

@@ -1,0 +1,160 @@
+"""The `s3tracker` command line: track, evaluate, make-data, train."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from s3tracker.errors import InputError
+
+
+def _size(text: str) -> tuple[int, int]:
+    """'WxH' -> (W, H)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 1280x1024, got '{text}'") from None
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"size too small: {text}")
+    return w, h
+
+
+def _tracker_options(args: argparse.Namespace) -> dict:
+    opts = {}
+    if getattr(args, "checkpoint", None):
+        opts["checkpoint"] = args.checkpoint
+    if getattr(args, "device", None):
+        opts["device"] = args.device
+    return opts
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from s3tracker.data.queries import grid_queries, read_queries
+    from s3tracker.data.video import open_video
+    from s3tracker.errors import atomic_output
+    from s3tracker.tracking import make_tracker
+    from s3tracker.tracking.overlay import write_overlay
+
+    video = open_video(args.video)
+    if args.queries:
+        queries = read_queries(args.queries, video.width, video.height, len(video))
+    else:
+        queries = grid_queries(args.grid, video.width, video.height)
+    tracker = make_tracker(args.tracker, **_tracker_options(args))
+    for out in filter(None, (args.output, args.overlay)):
+        with atomic_output(out):   # fail now, before tracking, if an output cannot be written
+            pass
+    result = tracker.track(video, queries, progress=True, total=len(video))
+    with atomic_output(args.output) as tmp, open(tmp, "wb") as f:
+        np.savez(f, tracks=result.tracks, visible=result.visible, queries=queries.astype(np.float32),
+                 latency_ms=result.latency_ms)
+    print(f"tracks: {args.output}  ({len(queries)} points, {len(result.tracks)} frames, "
+          f"median {np.median(result.latency_ms):.1f} ms/frame)")
+    if args.overlay:
+        write_overlay(video, result.tracks, result.visible, args.overlay, fps=video.fps, query_t=queries[:, 0])
+        print(f"overlay: {args.overlay}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from s3tracker.eval.evaluate import evaluate
+
+    evaluate(args.dataset, args.tracker, args.json, tracker_options=_tracker_options(args),
+             max_clips=args.max_clips)
+    return 0
+
+
+def cmd_make_data(args: argparse.Namespace) -> int:
+    from s3tracker.data.synthetic import make_dataset
+
+    width, height = args.size
+    seqs = make_dataset(args.out, clips=args.clips, frames=args.frames, width=width, height=height,
+                        seed=args.seed, points=args.points)
+    print(f"wrote {len(seqs)} clips under {args.out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from s3tracker.train.trainer import TrainOptions, train
+
+    size = None
+    if args.size:
+        w, h = args.size
+        size = (h, w)
+    opts = TrainOptions(data=args.data, out=args.out, config=args.config, steps=args.steps,
+                        batch_size=args.batch_size, size=size, gap=args.gap, lr=args.lr, seed=args.seed,
+                        checkpoint_every=args.checkpoint_every, val_every=args.val_every,
+                        crop_bottom=args.crop_bottom, resume=args.resume, device=args.device or "auto")
+    path = train(opts)
+    print(f"weights: {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="s3tracker", description="Self-supervised point tracking for surgical video.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("track", help="track query points through a video")
+    t.add_argument("video", help="video file, folder of numbered frames, or STIR sequence folder")
+    q = t.add_mutually_exclusive_group(required=True)
+    q.add_argument("--queries", help="CSV with header t,x,y (frame index, pixels) or JSON [[t,x,y],...]")
+    q.add_argument("--grid", type=int, help="track an N x N grid of points starting at frame 0")
+    t.add_argument("--output", required=True, help="output .npz: tracks (T,N,2), visible (T,N), queries, latency_ms")
+    t.add_argument("--overlay", help="also write an .mp4 with the tracked points drawn")
+    t.add_argument("--tracker", default="s3", help="s3 (default), lk, dis or zero")
+    t.add_argument("--checkpoint", help="model checkpoint (.safetensors) for --tracker s3")
+    t.add_argument("--device", choices=["cpu", "cuda"], help="device for --tracker s3 (default cpu)")
+    t.set_defaults(func=cmd_track)
+
+    e = sub.add_parser("evaluate", help="STIR protocol (and TAP-Vid where dense ground truth exists)")
+    e.add_argument("dataset", help="folder holding STIR-layout clips (*/left*/seq*)")
+    e.add_argument("--tracker", default="s3")
+    e.add_argument("--json", required=True, help="output JSON; the STIRMetrics positions file is written beside it")
+    e.add_argument("--checkpoint")
+    e.add_argument("--device", choices=["cpu", "cuda"])
+    e.add_argument("--max-clips", type=int, help="evaluate only the first N clips")
+    e.set_defaults(func=cmd_evaluate)
+
+    m = sub.add_parser("make-data", help="generate synthetic surgical clips with exact ground truth (STIR layout)")
+    m.add_argument("out")
+    m.add_argument("--clips", type=int, default=8)
+    m.add_argument("--frames", type=int, default=48)
+    m.add_argument("--size", type=_size, default=(1280, 1024), help="WxH (default 1280x1024)")
+    m.add_argument("--seed", type=int, default=1000, help="first seed; evaluation >= 1000, training < 900")
+    m.add_argument("--points", type=int, default=48, help="query points per clip")
+    m.set_defaults(func=cmd_make_data)
+
+    r = sub.add_parser("train", help="self-supervised training by contrastive random walks")
+    r.add_argument("--data", nargs="+", required=True, help="videos, frame folders, STIR or SurgT folders")
+    r.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
+    r.add_argument("--config", default="small", choices=["small", "base"])
+    r.add_argument("--steps", type=int, default=2000)
+    r.add_argument("--batch-size", type=int, default=8)
+    r.add_argument("--size", type=_size, help="WxH the network sees (default: the config's)")
+    r.add_argument("--gap", type=int, default=2, help="largest frame gap k of the t -> t+k -> t cycles")
+    r.add_argument("--lr", type=float, default=4e-4)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--checkpoint-every", type=int, default=100)
+    r.add_argument("--val-every", type=int, default=250)
+    r.add_argument("--crop-bottom", type=int, default=0, help="rows to drop at the bottom (a status bar)")
+    r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
+    r.add_argument("--device", choices=["cpu", "cuda"])
+    r.set_defaults(func=cmd_train)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    warnings.formatwarning = lambda msg, cat, *a, **k: f"s3tracker: warning: {msg}\n"
+    try:
+        return args.func(args)
+    except InputError as exc:
+        print(f"s3tracker: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("s3tracker: interrupted", file=sys.stderr)
+        return 130

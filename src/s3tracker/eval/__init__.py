@@ -1,0 +1,1 @@
+"""Evaluation: STIR protocol, TAP-Vid metrics and latency summaries (see ``metrics``)."""

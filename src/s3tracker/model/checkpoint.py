@@ -1,0 +1,94 @@
+"""Checkpoints: one safetensors file holding tensors and JSON metadata (never a pickle).
+
+Tensors are named `model.<param>` for the network and anything else (optimiser moments,
+RNG state) under its own prefix. The metadata holds `format` (FORMAT_VERSION), `kind`,
+`config` (ModelConfig as JSON) and `meta` (free JSON: step, training options...).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, safe_open, save_file
+
+from s3tracker.errors import InputError, atomic_output
+from s3tracker.model.config import ModelConfig
+from s3tracker.model.network import S3Net
+
+FORMAT_VERSION = 1
+
+
+def save_checkpoint(path: str | os.PathLike, config: ModelConfig, model_state: dict[str, torch.Tensor],
+                    kind: str = "s3net", extra: dict[str, torch.Tensor] | None = None,
+                    meta: dict | None = None) -> Path:
+    """Write atomically: a crash or a full disk leaves any previous file at `path` intact."""
+    tensors = {f"model.{k}": v.detach().contiguous().cpu() for k, v in model_state.items()}
+    for k, v in (extra or {}).items():
+        tensors[k] = v.detach().contiguous().cpu()
+    metadata = {"format": str(FORMAT_VERSION), "kind": kind, "config": json.dumps(config.to_dict()),
+                "meta": json.dumps(meta or {})}
+    path = Path(path)
+    try:
+        with atomic_output(path) as tmp:
+            save_file(tensors, str(tmp), metadata=metadata)
+    except OSError as exc:
+        raise InputError(f"cannot write checkpoint {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike, kind: str = "s3net"
+                    ) -> tuple[ModelConfig, dict[str, torch.Tensor], dict[str, torch.Tensor], dict]:
+    """-> (config, model state, other tensors, meta). `InputError` for a missing, corrupt,
+    foreign or future-format file, or one of another kind."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"no such checkpoint: {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise InputError(f"not a safetensors checkpoint: {path} ({exc})") from None
+    if metadata.get("format") != str(FORMAT_VERSION):
+        raise InputError(f"checkpoint {path} has format {metadata.get('format')!r}, this s3tracker reads {FORMAT_VERSION}")
+    if metadata.get("kind") != kind:
+        raise InputError(f"checkpoint {path} holds a '{metadata.get('kind')}' model, expected '{kind}'")
+    try:
+        config = ModelConfig.from_dict(json.loads(metadata["config"]))
+        meta = json.loads(metadata.get("meta", "{}"))
+    except (KeyError, TypeError, json.JSONDecodeError) as exc:
+        raise InputError(f"checkpoint {path} has an unreadable config ({exc})") from None
+    model = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+    other = {k: v for k, v in tensors.items() if not k.startswith("model.")}
+    return config, model, other, meta
+
+
+def load_state_checked(model: torch.nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
+    """Load a state dict, refusing with a clear reason if names or shapes do not match."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    wrong = [k for k in own if k in state and tuple(own[k].shape) != tuple(state[k].shape)]
+    if missing or unexpected or wrong:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing (e.g. {missing[0]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]})")
+        if wrong:
+            k = wrong[0]
+            parts.append(f"{len(wrong)} with wrong shapes (e.g. {k}: {tuple(state[k].shape)} vs {tuple(own[k].shape)})")
+        raise InputError(f"checkpoint {source} does not fit the model: " + "; ".join(parts))
+    model.load_state_dict(state)
+
+
+def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> S3Net:
+    """Build the network described by a checkpoint and load its weights (eval mode)."""
+    config, state, _, _ = read_checkpoint(path)
+    model = S3Net(config)
+    load_state_checked(model, state, str(path))
+    return model.to(device).eval()

@@ -1,0 +1,61 @@
+"""Named model configurations."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from s3tracker.errors import InputError
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture and working resolution of one S3-Tracker model.
+
+    channels: encoder stage widths; stride: feature stride (4 or 8); dim: feature width d;
+    blocks: transformer blocks; windows: attention windows per side (1 = global attention,
+    2 = 2x2 windows with a half-window shift on odd blocks); image_size: (H, W) pixels the
+    network sees, in training and in tracking (frames are resized to it).
+    """
+
+    name: str
+    channels: tuple[int, int, int] = (64, 96, 128)
+    stride: int = 4
+    dim: int = 128
+    blocks: int = 6
+    windows: int = 2
+    ffn_expansion: int = 4
+    image_size: tuple[int, int] = (320, 384)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown or "name" not in d:
+            raise InputError(f"checkpoint config has unknown or missing keys: {sorted(unknown) or ['name']}")
+        d = dict(d)
+        for key in ("channels", "image_size"):
+            if key in d:
+                d[key] = tuple(int(v) for v in d[key])
+        cfg = cls(**d)
+        if cfg.stride not in (4, 8) or cfg.dim % 4 or cfg.blocks < 1 or cfg.windows < 1:
+            raise InputError(f"checkpoint config is not a valid model: {d}")
+        return cfg
+
+
+CONFIGS: dict[str, ModelConfig] = {
+    # Trains and tracks on 2 CPU cores: stride 8, 2x2 shifted windows over a 32x40 map.
+    "small": ModelConfig("small", channels=(32, 48, 64), stride=8, dim=64, blocks=3, windows=2,
+                         ffn_expansion=2, image_size=(256, 320)),
+    # GMRW's size (GMFlow encoder, 6 blocks, d=128, 2x2 shifted windows), for GPUs.
+    "base": ModelConfig("base", channels=(64, 96, 128), stride=4, dim=128, blocks=6, windows=2,
+                        ffn_expansion=4, image_size=(320, 384)),
+}
+
+
+def get_config(name: str) -> ModelConfig:
+    if name not in CONFIGS:
+        raise InputError(f"unknown model config '{name}' (choose from: {', '.join(CONFIGS)})")
+    return CONFIGS[name]

@@ -1,0 +1,70 @@
+"""Trackers by name.
+
+    tracker = make_tracker("lk", win_size=31)
+    result = tracker.track(frames, queries)      # TrackResult: tracks (T, N, 2), visible (T, N)
+
+`TRACKERS` maps a name to a factory taking keyword options. A factory may be a
+`LazyFactory`, which imports its module only when the tracker is made (so heavy
+dependencies such as torch load only for the trackers that need them).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from typing import Callable
+
+from s3tracker.errors import InputError
+from s3tracker.tracking.base import OnlineSession, Tracker, TrackResult, inside
+from s3tracker.tracking.classical import DISTracker, LKTracker, ZeroTracker
+
+
+class LazyFactory:
+    """A tracker factory imported on first use: `module.attr(**options)`."""
+
+    def __init__(self, module: str, attr: str):
+        self.module, self.attr = module, attr
+
+    def resolve(self) -> Callable[..., Tracker]:
+        return getattr(importlib.import_module(self.module), self.attr)
+
+    def __call__(self, **options) -> Tracker:
+        return self.resolve()(**options)
+
+    def __repr__(self) -> str:
+        return f"LazyFactory({self.module!r}, {self.attr!r})"
+
+
+TRACKERS: dict[str, Callable[..., Tracker]] = {
+    "zero": ZeroTracker,
+    "lk": LKTracker,
+    "dis": DISTracker,
+    # The model tracker is registered here, imported lazily, e.g.:
+    # "s3": LazyFactory("s3tracker.tracking.s3", "S3Tracker"),
+}
+
+
+def tracker_names() -> list[str]:
+    """The registered tracker names, in registration order."""
+    return list(TRACKERS)
+
+
+def make_tracker(name: str, **options) -> Tracker:
+    """Build the tracker registered as `name` with keyword `options`.
+
+    Raises `InputError` for an unknown name or an option the tracker does not take."""
+    if name not in TRACKERS:
+        raise InputError(f"unknown tracker '{name}' (choose from: {', '.join(TRACKERS)})")
+    factory = TRACKERS[name]
+    target = factory.resolve() if isinstance(factory, LazyFactory) else factory
+    try:
+        inspect.signature(target).bind(**options)
+    except TypeError as exc:
+        raise InputError(f"tracker '{name}' does not take these options {sorted(options)}: {exc}") from None
+    except ValueError:       # no signature to inspect (a builtin): let the call decide
+        pass
+    return target(**options)
+
+
+__all__ = ["TRACKERS", "LazyFactory", "make_tracker", "tracker_names", "Tracker", "OnlineSession",
+           "TrackResult", "inside", "ZeroTracker", "LKTracker", "DISTracker"]

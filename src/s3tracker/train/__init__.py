@@ -1,0 +1,1 @@
+"""Self-supervised training by contrastive random walks (palindrome cycles under two views)."""
