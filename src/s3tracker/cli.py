@@ -22,11 +22,10 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _tracker_options(args: argparse.Namespace) -> dict:
-    opts = {}
-    if getattr(args, "checkpoint", None):
-        opts["checkpoint"] = args.checkpoint
-    if getattr(args, "device", None):
-        opts["device"] = args.device
+    """--checkpoint and --device, which only the model tracker takes."""
+    opts = {k: v for k in ("checkpoint", "device") if (v := getattr(args, k, None))}
+    if opts and args.tracker != "s3":
+        raise InputError(f"--{'/--'.join(opts)} applies to --tracker s3 only")
     return opts
 
 

@@ -39,8 +39,7 @@ TRACKERS: dict[str, Callable[..., Tracker]] = {
     "zero": ZeroTracker,
     "lk": LKTracker,
     "dis": DISTracker,
-    # The model tracker is registered here, imported lazily, e.g.:
-    # "s3": LazyFactory("s3tracker.tracking.s3", "S3Tracker"),
+    "s3": LazyFactory("s3tracker.tracking.s3", "S3Tracker"),
 }
 
 

@@ -24,9 +24,11 @@ def random_views(batch: int, generator: torch.Generator, scale: tuple[float, flo
     sy = torch.sqrt(area / ar).clamp(max=1.0)
     angle = math.radians(max_rotation_deg) * (2 * u[:, 2] - 1)
     cos, sin = torch.cos(angle), torch.sin(angle)
-    # extent of the rotated crop's bounding box, so it stays inside [-1, 1]
-    ex = (sx * cos.abs() + sy * sin.abs()).clamp(max=1.0)
-    ey = (sx * sin.abs() + sy * cos.abs()).clamp(max=1.0)
+    # half-extents of the rotated crop's bounding box; shrink the crop until it fits in [-1, 1]
+    ex = sx * cos.abs() + sy * sin.abs()
+    ey = sx * sin.abs() + sy * cos.abs()
+    shrink = torch.maximum(torch.ones_like(ex), torch.maximum(ex, ey))
+    sx, sy, ex, ey = sx / shrink, sy / shrink, ex / shrink, ey / shrink
     tx = (1 - ex) * (2 * u[:, 3] - 1)
     ty = (1 - ey) * (2 * u[:, 4] - 1)
     theta = torch.zeros(batch, 2, 3)

@@ -1,0 +1,352 @@
+"""Scene model of the synthetic surgical benchmark: tissue texture, camera, non-rigid
+deformation, instruments and the per-frame renderer (the public API is in
+`s3tracker.data.synthetic`).
+
+Geometry. Image pixel centres sit at integer coordinates. The image->tissue map of frame t
+is `M_t(p) = C_t(p + D_t(p)) + o`: `D_t` is a smooth displacement field in image pixels
+(Gaussian bumps whose centres, widths and directions are attached to the tissue), `C_t` a
+mild homography (camera translation, rotation, zoom and tilt) and `o` the offset of the
+tissue canvas. Frames are rendered by sampling the tissue canvas at `M_t(p)` for every
+pixel (cv2.remap), so a tissue point `u` is seen exactly where `M_t(p) = u`.
+All lengths scale with the frame width (reference 1280 px), times are in seconds (25 fps).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+FPS = 25.0
+NUISANCES = ("lighting", "specular", "smoke", "vignetting", "flicker", "instruments", "shadows", "noise")
+_SOURCES = ("retina", "immunohistochemistry", "moon", "gravel", "grass")
+_F32 = np.float32
+
+
+# ----------------------------------------------------------------------------- textures
+@functools.lru_cache(maxsize=None)
+def _source(name: str) -> np.ndarray:
+    """A scikit-image picture bundled with the package (no download) -> (h, w) float32 in [0, 1]."""
+    import skimage.data
+
+    img = getattr(skimage.data, name)()
+    if name == "retina":  # green channel inside the fundus disc: vessel-rich
+        c, r = img.shape[0] // 2, int(img.shape[0] * 0.3)
+        img = img[c - r:c + r, c - r:c + r, 1]
+    elif img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    return img.astype(_F32) / 255.0
+
+
+def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur; large sigmas go through a down-sampled copy (cheap, smooth)."""
+    if sigma <= 6:
+        return cv2.GaussianBlur(img, (0, 0), sigma)
+    f = sigma / 3.0
+    h, w = img.shape[:2]
+    small = cv2.resize(img, (max(2, round(w / f)), max(2, round(h / f))), interpolation=cv2.INTER_AREA)
+    return cv2.resize(cv2.GaussianBlur(small, (0, 0), 3.0), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def _noise(rng: np.random.Generator, h: int, w: int, cell: float) -> np.ndarray:
+    """Smooth random field with feature size `cell` px -> (h, w) float32, zero mean, unit std."""
+    cell = max(cell, 1.0)
+    gh, gw = int(h / cell) + 4, int(w / cell) + 4
+    g = rng.standard_normal((gh, gw)).astype(_F32)
+    big = cv2.resize(g, (int(gw * cell), int(gh * cell)), interpolation=cv2.INTER_CUBIC)
+    o = int(cell)
+    out = big[o:o + h, o:o + w]
+    return (out - out.mean()) / (out.std() + 1e-6)
+
+
+def _picture_layer(rng: np.random.Generator, h: int, w: int, scale: float) -> np.ndarray:
+    """A random crop of a bundled picture, resized, flipped and high-passed -> (h, w) float32."""
+    src = _source(_SOURCES[rng.integers(len(_SOURCES))])
+    if rng.random() < 0.5:
+        src = src.T
+    sh, sw = src.shape
+    # a source pixel covers `mag` output pixels (1.5..4 at 1280 wide)
+    mag = rng.uniform(1.5, 4.0) * scale
+    ch, cw = min(sh, max(8, int(h / mag))), min(sw, max(8, int(w / mag)))
+    y0, x0 = rng.integers(0, sh - ch + 1), rng.integers(0, sw - cw + 1)
+    crop = np.ascontiguousarray(src[y0:y0 + ch, x0:x0 + cw][:: rng.choice([-1, 1]), :: rng.choice([-1, 1])])
+    interp = cv2.INTER_CUBIC if mag >= 1 else cv2.INTER_AREA
+    img = cv2.resize(crop, (w, h), interpolation=interp)
+    img = img - _blur(img, 60 * scale)
+    return img / (img.std() + 1e-6)
+
+
+def _vessels(rng: np.random.Generator, h: int, w: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Branching vessel masks on the canvas -> (major, capillary) (h, w) float32 in [0, 1]."""
+    masks = [np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)]
+    n_trunks = max(2, int(round(rng.uniform(3, 6) * h * w / (1.8e6 * scale * scale))))
+    stack = []
+    for _ in range(n_trunks):
+        stack.append((rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0, 2 * math.pi),
+                      rng.uniform(4, 10) * scale, 0))
+    n_cap = int(rng.integers(8, 20) * h * w / (1.8e6 * scale * scale)) + 2
+    for _ in range(n_cap):
+        stack.append((rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0, 2 * math.pi), 1.5 * scale, 2))
+    step = 9.0 * scale
+    while stack:
+        x, y, ang, th, depth = stack.pop()
+        pts = [(x, y)]
+        curv = rng.normal(0, 0.03)
+        for _ in range(int(rng.uniform(30, 110) * 0.65 ** depth)):
+            ang += curv + rng.normal(0, 0.13)
+            x, y = x + step * math.cos(ang), y + step * math.sin(ang)
+            pts.append((x, y))
+            if depth < 3 and rng.random() < 0.045:
+                stack.append((x, y, ang + rng.choice([-1, 1]) * rng.uniform(0.4, 1.1), th * 0.6, depth + 1))
+            if not (-0.1 * w < x < 1.1 * w and -0.1 * h < y < 1.1 * h):
+                break
+        if len(pts) > 1:
+            arr = (np.asarray(pts) * 16).astype(np.int32).reshape(-1, 1, 2)
+            m = masks[0] if depth < 2 else masks[1]
+            cv2.polylines(m, [arr], False, 255, max(1, int(round(th))), cv2.LINE_AA, shift=4)
+    s = max(0.6, 1.2 * scale)
+    return tuple(cv2.GaussianBlur(m.astype(_F32) / 255.0, (0, 0), s) for m in masks)
+
+
+def make_tissue(rng: np.random.Generator, h: int, w: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Procedural tissue canvas -> albedo (h, w, 3) float32 RGB in [0, 1] and height (h, w)
+    float32 in pixels (for the normals of shading and specular highlights)."""
+    pic = 0.65 * _picture_layer(rng, h, w, scale) + 0.45 * _picture_layer(rng, h, w, scale)
+    mid = _noise(rng, h, w, 45 * scale)
+    fine = _noise(rng, h, w, 5 * scale)
+    low = _noise(rng, h, w, 320 * scale)
+    detail = 0.55 * pic + 0.35 * mid + 0.12 * fine
+    fat = 1.0 / (1.0 + np.exp(-3.0 * (low - rng.uniform(0.3, 1.2))))
+    pink = np.array(rng.uniform([0.72, 0.30, 0.28], [0.86, 0.42, 0.40]), _F32)
+    yellow = np.array(rng.uniform([0.84, 0.56, 0.32], [0.92, 0.68, 0.44]), _F32)
+    base = pink + fat[..., None] * (yellow - pink)
+    bright = np.clip(0.74 + 0.11 * detail + 0.06 * _noise(rng, h, w, 140 * scale), 0.3, 1.1)
+    albedo = base * bright[..., None]
+    redness = 0.08 * _noise(rng, h, w, 90 * scale)
+    albedo[..., 1] *= 1 - redness
+    albedo[..., 2] *= 1 - redness
+    major, cap = _vessels(rng, h, w, scale)
+    vcol = np.array([0.50, 0.07, 0.10], _F32)
+    for a, k in ((cap, 0.45), (major, 0.8)):
+        a = (k * a)[..., None]
+        albedo = albedo * (1 - a) + a * vcol * bright[..., None]
+    height = (9.0 * _noise(rng, h, w, 70 * scale) + 2.5 * _noise(rng, h, w, 18 * scale)
+              + 0.8 * _blur(detail, 2 * scale) + 1.5 * major) * scale
+    return np.clip(albedo, 0, 1).astype(_F32), height.astype(_F32)
+
+
+# ----------------------------------------------------------------------------- motion
+def _osc(rng: np.random.Generator, n: int, amp: tuple[float, float], freq: tuple[float, float]) -> np.ndarray:
+    """(n, 3) rows (amplitude, frequency Hz, phase) of a sum of sinusoids."""
+    return np.stack([rng.uniform(*amp, n) * rng.choice([-1, 1], n), rng.uniform(*freq, n),
+                     rng.uniform(0, 2 * math.pi, n)], axis=1)
+
+
+def _osc_value(p: np.ndarray, tau: float) -> float:
+    """Sum of sinusoids at time tau (s), minus its value at 0 (so it starts at 0)."""
+    return float(np.sum(p[:, 0] * (np.sin(2 * math.pi * p[:, 1] * tau + p[:, 2]) - np.sin(p[:, 2]))))
+
+
+class Camera:
+    """Smooth camera motion: `homography(t)` (3, 3) float64 maps image pixels to world
+    (tissue-plane) pixels; `zoom(t)` is the image/world scale, `angle(t)` the rotation."""
+
+    def __init__(self, rng: np.random.Generator, width: int, height: int, still: bool = False):
+        self.c = np.array([(width - 1) / 2, (height - 1) / 2])
+        k = 0.0 if still else 1.0
+        self.z0 = rng.uniform(0.92, 1.12)
+        self.tx = _osc(rng, 2, (0.012 * k, 0.05 * k), (0.08, 0.35)) * [width, 1, 1]
+        self.ty = _osc(rng, 2, (0.012 * k, 0.05 * k), (0.08, 0.35)) * [width, 1, 1]
+        self.rot = _osc(rng, 2, (0.0, 0.1 * k), (0.05, 0.3))
+        self.logz = _osc(rng, 2, (0.0, 0.1 * k), (0.05, 0.3))
+        self.p0 = rng.uniform(-0.06, 0.06, 2) / width * k
+        self.pv = [_osc(rng, 1, (0.0, 0.05 * k / width), (0.05, 0.3)) for _ in range(2)]
+
+    def zoom(self, t: int) -> float:
+        return self.z0 * math.exp(_osc_value(self.logz, t / FPS))
+
+    def angle(self, t: int) -> float:
+        return _osc_value(self.rot, t / FPS)
+
+    def homography(self, t: int) -> np.ndarray:
+        tau = t / FPS
+        z, th = self.zoom(t), self.angle(t)
+        cs, sn = math.cos(th) / z, math.sin(th) / z
+        px, py = self.p0[0] + _osc_value(self.pv[0], tau), self.p0[1] + _osc_value(self.pv[1], tau)
+        cx, cy = self.c
+        pre = np.array([[1, 0, -cx], [0, 1, -cy], [px, py, 1.0]])
+        post = np.array([[cs, -sn, cx + _osc_value(self.tx, tau)], [sn, cs, cy + _osc_value(self.ty, tau)],
+                         [0, 0, 1.0]])
+        return post @ pre
+
+
+class Deformation:
+    """Breathing / pulsation field D_t(p) in image pixels: a sum of Gaussian bumps, each
+    translational (amplitude vector) or radial (swelling), with time-varying amplitude.
+    Bumps are attached to the tissue (world centre, width and direction follow the camera).
+    The sum of the bumps' maximum gradient norms is kept <= `max_grad` < 1, so p + D_t(p)
+    is a bijection and det(I + grad D) > 0 everywhere."""
+
+    def __init__(self, rng: np.random.Generator, width: int, height: int, still: bool = False,
+                 max_grad: float = 0.45):
+        w, h = width, height
+        rows = []  # cx, cy, sigma, ax, ay, radial, freq, phase   (world px / dimensionless)
+        for _ in range(1):  # breathing: one broad shift
+            sig, a, f = rng.uniform(0.5, 0.9) * w, rng.uniform(0.006, 0.016) * w, rng.uniform(0.18, 0.33)
+            rows.append(self._row(rng, w, h, sig, a, 0.0, f))
+        for _ in range(rng.integers(2, 5)):  # local slow deformation (pushing, sliding)
+            sig, a, f = rng.uniform(0.08, 0.2) * w, rng.uniform(0.003, 0.012) * w, rng.uniform(0.1, 0.6)
+            rows.append(self._row(rng, w, h, sig, a, 0.0, f))
+        for _ in range(rng.integers(2, 5)):  # pulsation: radial swelling near vessels
+            sig = rng.uniform(0.04, 0.1) * w
+            rad = rng.uniform(0.0015, 0.004) * w / (sig * math.exp(-0.5))
+            rows.append(self._row(rng, w, h, sig, 0.0, rad, rng.uniform(0.9, 1.5)))
+        p = np.array(rows)
+        if still:
+            p[:, 3:6] = 0
+        bound = np.sum(np.hypot(p[:, 3], p[:, 4]) * math.exp(-0.5) / p[:, 2] + np.abs(p[:, 5]))
+        if bound > max_grad:
+            p[:, 3:6] *= max_grad / bound
+        self.p = p
+
+    @staticmethod
+    def _row(rng, w, h, sig, amp, rad, freq):
+        ang = rng.uniform(0, 2 * math.pi)
+        return [rng.uniform(-0.1, 1.1) * w, rng.uniform(-0.1, 1.1) * h, sig,
+                amp * math.cos(ang), amp * math.sin(ang), rad, freq, rng.uniform(0, 2 * math.pi)]
+
+    def frame_params(self, t: int, cam: Camera) -> np.ndarray:
+        """(K, 6) rows (cx, cy, sigma, ax, ay, radial) in image pixels at frame t."""
+        p = self.p
+        s = np.sin(2 * math.pi * p[:, 6] * t / FPS + p[:, 7])
+        hinv = np.linalg.inv(cam.homography(t))
+        q = hinv @ np.stack([p[:, 0], p[:, 1], np.ones(len(p))])
+        z, th = cam.zoom(t), cam.angle(t)
+        c, sn = math.cos(-th), math.sin(-th)
+        ax, ay = z * s * p[:, 3], z * s * p[:, 4]
+        return np.stack([q[0] / q[2], q[1] / q[2], p[:, 2] * z, c * ax - sn * ay, sn * ax + c * ay,
+                         s * p[:, 5]], axis=1)
+
+    @staticmethod
+    def grid(fp: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Field on the grid ys x xs -> (Dx, Dy), each (len(ys), len(xs)) float32 (separable, matmul)."""
+        fp = fp.astype(_F32)
+        cx, cy, sg, ax, ay, r = (fp[:, i:i + 1] for i in range(6))
+        X, Y = xs[None, :] - cx, ys[None, :] - cy
+        gX, gY = np.exp(-X * X / (2 * sg * sg)), np.exp(-Y * Y / (2 * sg * sg))
+        dx = np.concatenate([gY * ax, gY * r]).T @ np.concatenate([gX, X * gX])
+        dy = np.concatenate([gY * ay, Y * gY * r]).T @ np.concatenate([gX, gX])
+        return dx, dy
+
+    @staticmethod
+    def points(fp: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Field and its Jacobian at points -> D (N, 2), dD/dp (N, 2, 2) float64."""
+        cx, cy, sg, ax, ay, r = fp.T
+        X, Y = x[:, None] - cx, y[:, None] - cy
+        G = np.exp(-(X * X + Y * Y) / (2 * sg * sg))
+        Gx, Gy = -X / sg ** 2 * G, -Y / sg ** 2 * G
+        fx, fy = ax + r * X, ay + r * Y
+        D = np.stack([(fx * G).sum(1), (fy * G).sum(1)], axis=1)
+        J = np.empty((len(x), 2, 2))
+        J[:, 0, 0] = (r * G + fx * Gx).sum(1)
+        J[:, 0, 1] = (fx * Gy).sum(1)
+        J[:, 1, 0] = (fy * Gx).sum(1)
+        J[:, 1, 1] = (r * G + fy * Gy).sum(1)
+        return D, J
+
+
+# ----------------------------------------------------------------------------- instruments
+@dataclass
+class InstrumentPose:
+    ex: float  # entry point (outside the frame), image px
+    ey: float
+    dx: float  # unit shaft direction, pointing into the frame
+    dy: float
+    length: float  # entry -> tip distance, px
+    radius: float  # shaft radius, px
+    jaw: float  # jaw opening angle, rad
+
+
+class Instrument:
+    """A metallic shaft entering from a frame edge, with two jaws at its tip. The shape is
+    analytic (`alpha`) so its rendered mask and the visibility test at points agree exactly."""
+
+    def __init__(self, rng: np.random.Generator, width: int, height: int, frames: int):
+        w, h = width, height
+        self.r = rng.uniform(0.022, 0.036) * w
+        side = rng.integers(4)
+        u = rng.uniform(0.15, 0.85)
+        pad = 0.08 * w
+        self.e = np.array([[u * w, -pad], [w + pad, u * h], [u * w, h + pad], [-pad, u * h]][side])
+        target = np.array([rng.uniform(0.3, 0.7) * w, rng.uniform(0.3, 0.7) * h])
+        v = target - self.e
+        self.a0 = math.atan2(v[1], v[0])
+        self.dist = float(np.hypot(*v))
+        self.swing = _osc(rng, 2, (0.03, 0.15), (0.1, 0.5))
+        # insertion: starts outside or part-way in, sweeps in (and sometimes back out)
+        dur = max(frames - 1, 1) / FPS
+        self.l0 = rng.uniform(-0.1, 0.6) * self.dist
+        self.lv = rng.uniform(0.2, 0.8) * self.dist / max(dur, 1.0)
+        self.lo = _osc(rng, 1, (0.05 * self.dist, 0.2 * self.dist), (0.1, 0.4))
+        self.jf, self.jp = rng.uniform(0.3, 1.0), rng.uniform(0, 2 * math.pi)
+        self.metal = np.array(rng.uniform([0.55, 0.57, 0.6], [0.75, 0.77, 0.8]), _F32)
+
+    def pose(self, t: int) -> InstrumentPose:
+        tau = t / FPS
+        ang = self.a0 + _osc_value(self.swing, tau)
+        length = self.l0 + self.lv * tau + _osc_value(self.lo, tau)
+        length = min(max(length, 0.0), 1.25 * self.dist)
+        jaw = 0.3 * (1 + math.sin(2 * math.pi * self.jf * tau + self.jp))
+        return InstrumentPose(self.e[0], self.e[1], math.cos(ang), math.sin(ang), length, self.r, jaw)
+
+    @staticmethod
+    def _jaw_frames(p: InstrumentPose):
+        for j in (1.0, -1.0):
+            yield j, math.cos(j * p.jaw), math.sin(j * p.jaw)
+
+    @staticmethod
+    def alpha(p: InstrumentPose, x: np.ndarray, y: np.ndarray, shade: bool = False):
+        """Coverage in [0, 1] at pixel coordinates x, y (float32, broadcastable); with
+        `shade`, also the RGB colour (..., 3). Arithmetic only, so it is shape-independent."""
+        f = _F32
+        X, Y = x - f(p.ex), y - f(p.ey)
+        a = X * f(p.dx) + Y * f(p.dy)  # along the shaft
+        b = Y * f(p.dx) - X * f(p.dy)  # across
+        r = f(p.radius)
+        shaft = np.clip(r - np.abs(b) + f(0.5), 0, 1) * np.clip(f(p.length) - a + f(0.5), 0, 1)
+        al, lj, hw, c0 = a - f(p.length), f(1.5 * p.radius), f(0.32 * p.radius), f(0.3 * p.radius)
+        out = shaft
+        jaws = []
+        for j, cs, sn in Instrument._jaw_frames(p):
+            aj = al * f(cs) + b * f(sn)
+            bj = b * f(cs) - al * f(sn) - f(j) * c0
+            width = hw * (f(1) - f(0.75) * np.clip(aj / lj, 0, 1))
+            cov = (np.clip(width - np.abs(bj) + f(0.5), 0, 1) * np.clip(aj + f(0.5), 0, 1)
+                   * np.clip(lj - aj + f(0.5), 0, 1))
+            jaws.append((cov, bj, width))
+            out = np.maximum(out, cov)
+        if not shade:
+            return out
+        nb = np.clip(b / r, -1, 1)
+        diff = np.sqrt(np.maximum(1 - nb * nb, 0))
+        stripe = np.exp(-((nb - f(0.35)) / f(0.14)) ** 2)
+        lum = f(0.2) + f(0.6) * diff
+        ring = np.exp(-((al + f(0.5) * r) / (f(0.08) * r)) ** 2)  # dark ring near the tip
+        lum = lum * (1 - f(0.6) * ring)
+        for cov, bj, width in jaws:
+            jl = f(0.25) + f(0.35) * np.clip(1 - np.abs(bj) / np.maximum(width, f(1e-3)), 0, 1)
+            lum = np.where(cov > shaft, jl, lum)
+            stripe = np.where(cov > shaft, stripe * f(0.3), stripe)
+        return out, lum, stripe
+
+    def roi(self, p: InstrumentPose, width: int, height: int, shift: float = 0.0):
+        """Bounding box (x0, y0, x1, y1) of the instrument clipped to the frame, or None."""
+        tip = np.array([p.ex + p.dx * p.length, p.ey + p.dy * p.length]) - [shift, 0]
+        e = np.array([p.ex, p.ey]) - [shift, 0]
+        m = 2.2 * p.radius + 2
+        x0, x1 = int(max(0, min(e[0], tip[0]) - m)), int(min(width, max(e[0], tip[0]) + m + 1))
+        y0, y1 = int(max(0, min(e[1], tip[1]) - m)), int(min(height, max(e[1], tip[1]) + m + 1))
+        return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None

@@ -1,0 +1,97 @@
+"""`s3tracker evaluate`: the STIR protocol over every clip of a dataset, plus TAP-Vid
+metrics where a clip carries dense ground truth (`groundtruth.npz`), plus latency.
+
+Each clip's video is streamed once: the STIR start points (frame 0) and, where present,
+the dense ground truth's queries are tracked together. Output JSON:
+
+    {"tracker": name, "n_clips": C,
+     "stir": {"delta_avg", "acc": {"4", ...}, "epe", "n_points", ...},
+     "stir_control": {... the zero-motion control, scored the same way ...},
+     "tapvid": {"average_jaccard", "occlusion_accuracy", "delta_avg", ...} (or null),
+     "latency_ms": {"median", "p95", "mean", "fps", "n_frames"},
+     "positions": "<the STIRMetrics positions file>"}
+
+NaN (a metric with nothing to average) is written as null.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from s3tracker.data.stir import find_stir_clips, write_positions_json
+from s3tracker.data.video import open_video
+from s3tracker.errors import atomic_output
+from s3tracker.eval.metrics import (latency_summary, mean_metrics, stir_clip_distances,
+                                    stir_control_distances, stir_summary, tapvid_metrics)
+from s3tracker.tracking import make_tracker
+
+WARMUP_FRAMES = 5
+
+
+def _clean(obj):
+    """Replace NaN/inf floats by None, recursively, so the JSON is strict."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def positions_path(json_path: str | Path) -> Path:
+    """The positions file written beside OUT.json: OUT_positions.json."""
+    p = Path(json_path)
+    return p.with_name(p.stem + "_positions.json")
+
+
+def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, tracker_options: dict | None = None,
+             max_clips: int | None = None, progress: bool = True) -> dict:
+    """Run one tracker over every STIR clip under `dataset`; write and return the results."""
+    clips = find_stir_clips(dataset)[:max_clips]
+    tracker = make_tracker(tracker_name, **(tracker_options or {}))
+    for out in (json_path, positions_path(json_path)):
+        with atomic_output(out):      # fail before the long work if an output cannot be written
+            pass
+    distances, control, tapvid, latencies, positions = [], [], [], [], {}
+    for clip in tqdm(clips, desc=f"evaluate[{tracker_name}]", unit="clip", disable=not progress):
+        video = open_video(clip.video)
+        start = np.concatenate([np.zeros((len(clip.start_points), 1)), clip.start_points], axis=1)
+        queries = [start]
+        if clip.dense_gt is not None:
+            queries.append(np.asarray(clip.dense_gt["queries"], dtype=np.float64))
+        result = tracker.track(video, np.concatenate(queries), progress=progress, total=len(video))
+        n = len(start)
+        pred_end = result.tracks[-1, :n]
+        distances.append(stir_clip_distances(pred_end, clip.end_points, width=video.width))
+        control.append(stir_control_distances(clip.start_points, clip.end_points, width=video.width))
+        positions[clip.name] = pred_end
+        if clip.dense_gt is not None:
+            gt = clip.dense_gt
+            t = min(len(result.tracks), len(gt["tracks"]))
+            tapvid.append(tapvid_metrics(gt["queries"], gt["tracks"][:t], gt["visible"][:t],
+                                         result.tracks[:t, n:], result.visible[:t, n:], video.width, video.height))
+        latencies.append(result.latency_ms[WARMUP_FRAMES:] if len(result.latency_ms) > WARMUP_FRAMES
+                         else result.latency_ms)
+    summary = {
+        "tracker": tracker_name,
+        "dataset": str(dataset),
+        "n_clips": len(clips),
+        "stir": stir_summary(distances),
+        "stir_control": stir_summary(control),
+        "tapvid": mean_metrics(tapvid) if tapvid else None,
+        "latency_ms": latency_summary(np.concatenate(latencies), warmup=0),
+        "positions": str(positions_path(json_path)),
+    }
+    write_positions_json(positions_path(json_path), positions)
+    with atomic_output(json_path) as tmp:
+        tmp.write_text(json.dumps(_clean(summary), indent=2))
+    stir = summary["stir"]
+    print(f"{tracker_name}: STIR delta_avg {stir['delta_avg']:.3f}, EPE {stir['epe']:.2f} px "
+          f"over {stir['n_points']} points in {len(clips)} clips -> {json_path}")
+    return summary
