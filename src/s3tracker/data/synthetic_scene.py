@@ -350,3 +350,288 @@ class Instrument:
         x0, x1 = int(max(0, min(e[0], tip[0]) - m)), int(min(width, max(e[0], tip[0]) + m + 1))
         y0, y1 = int(max(0, min(e[1], tip[1]) - m)), int(min(height, max(e[1], tip[1]) + m + 1))
         return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
+
+
+# ----------------------------------------------------------------------------- scene
+def _homography_apply(hm: np.ndarray, x: np.ndarray, y: np.ndarray):
+    a = hm[0, 0] * x + hm[0, 1] * y + hm[0, 2]
+    b = hm[1, 0] * x + hm[1, 1] * y + hm[1, 2]
+    c = hm[2, 0] * x + hm[2, 1] * y + hm[2, 2]
+    return a, b, c
+
+
+class Scene:
+    """One clip's random content (camera, deformation, tissue, instruments, nuisances) and
+    its renderer. Geometry and texture depend on `seed` only; `nuisances` only switches
+    the listed effects (names in `NUISANCES`) on, without changing anything else."""
+
+    def __init__(self, seed: int, frames: int, width: int, height: int, nuisances=NUISANCES):
+        if frames < 1 or width < 32 or height < 32:
+            raise ValueError(f"need frames >= 1 and a size of at least 32x32, got {frames} frames, {width}x{height}")
+        self.seed, self.T, self.W, self.H = int(seed), int(frames), int(width), int(height)
+        unknown = set(nuisances) - set(NUISANCES)
+        if unknown:
+            raise ValueError(f"unknown nuisances {sorted(unknown)}; choose from {NUISANCES}")
+        self.on = frozenset(nuisances)
+        self.scale = sc = width / 1280.0
+        motion, tissue, tools, nui = (np.random.default_rng(s) for s in np.random.SeedSequence(self.seed).spawn(4))
+        W, H = self.W, self.H
+        self.cam = Camera(motion, W, H)
+        self.deform = Deformation(motion, W, H)
+        # rectified stereo: right pixel p sees the tissue of left pixel p + (d(p), 0)
+        self.focal = 0.85 * W
+        self.baseline_mm = float(motion.uniform(4.0, 5.5))
+        self.depth_mm = float(motion.uniform(70.0, 120.0))
+        tilt = motion.uniform(-0.15, 0.15, 2)
+        xs, ys = np.arange(W, dtype=_F32), np.arange(H, dtype=_F32)
+        z = self.depth_mm * (1 + tilt[0] * (xs[None, :] - W / 2) / W + tilt[1] * (ys[:, None] - H / 2) / H)
+        self.inv_depth = (1.0 / z).astype(_F32)
+        zooms = [self.cam.zoom(t) for t in range(self.T)]
+        self.fbz = [self.focal * self.baseline_mm * zm for zm in zooms]  # disparity = fbz * inv_depth
+        pad = int(math.ceil(max(self.fbz) * float(self.inv_depth.max()))) + 2
+        self.xs_ext, self.ys, self.xs = np.arange(W + pad, dtype=_F32), ys, xs
+        self.ygrid = np.repeat(ys[:, None], W, axis=1)
+        # tissue canvas: bounding box of the extended frame's border over all frames
+        self.offset = np.zeros(2)
+        bx = np.concatenate([np.linspace(-2, W + pad + 2, 200), np.full(200, W + pad + 2),
+                             np.linspace(-2, W + pad + 2, 200), np.full(200, -2.0)])
+        by = np.concatenate([np.full(200, -2.0), np.linspace(-2, H + 2, 200), np.full(200, H + 2.0),
+                             np.linspace(-2, H + 2, 200)])
+        border = np.concatenate([self.tissue_map(t, np.stack([bx, by], 1)) for t in range(self.T)])
+        margin = 8.0
+        lo, hi = border.min(0), border.max(0)
+        self.offset = margin - lo
+        cw, ch = (int(math.ceil(v)) for v in hi - lo + 2 * margin)
+        self.albedo, self.height_map = make_tissue(tissue, ch, cw, sc)
+        self.tissue_colour = self.albedo[::8, ::8].reshape(-1, 3).mean(0)
+        # instruments
+        self.instruments = [Instrument(tools, W, H, self.T) for _ in range(1 + int(tools.random() < 0.4))]
+        self.shadow_off = tools.uniform(0.012, 0.03, 2) * W * tools.choice([-1, 1], 2)
+        self.inst_depth_ratio = tools.uniform(0.5, 0.7)
+        # nuisances (always drawn, so switching one off changes nothing else)
+        self.light = [_osc(nui, 2, (0.05 * W, 0.25 * W), (0.05, 0.4)) for _ in range(2)]
+        self.light0 = nui.uniform(-0.15, 0.15, 2) * W
+        self.shininess = nui.uniform(30, 70)
+        self.spec_gain = nui.uniform(0.5, 1.0)
+        self.spec_colour = np.array([1.0, 0.97, 0.95], _F32)
+        r2 = ((xs[None, :] - W / 2) ** 2 + (ys[:, None] - H / 2) ** 2) / (0.25 * (W * W + H * H))
+        rho = nui.uniform(0.8, 1.3)
+        self.vignette = (1.0 / (1.0 + r2 / rho ** 2) ** 2).astype(_F32)
+        self.vignette /= float(self.vignette.max())
+        self.gain0 = nui.uniform(1.0, 1.15)
+        self.flicker = _osc(nui, 2, (0.01, 0.04), (0.5, 3.0))
+        self.jitter = nui.normal(0, 0.012, self.T)
+        self.noise_sigma = nui.uniform(0.006, 0.018)
+        n_puffs = int(nui.integers(0, 3))
+        dur = max(self.T - 1, 1) / FPS
+        self.puffs = [(nui.uniform(0, dur), nui.uniform(0.3, 1.2), nui.uniform(0.25, 0.6)) for _ in range(n_puffs)]
+        self.sm_h, self.sm_w = max(8, H // 8), max(8, W // 8)
+        self.smoke = [_noise(nui, 3 * self.sm_h, 3 * self.sm_w, c * self.sm_w / 160) for c in (24, 9)]
+        self.smoke_v = nui.uniform(-0.2, 0.2, (2, 2)) * self.sm_w
+        self.smoke_colour = np.array(nui.uniform([0.78, 0.74, 0.72], [0.9, 0.88, 0.86]), _F32)
+
+    # -- geometry -----------------------------------------------------------------------
+    def _tissue_h(self, t: int) -> np.ndarray:
+        """(3, 3) homography image-with-deformation -> tissue canvas of frame t."""
+        off = np.array([[1, 0, self.offset[0]], [0, 1, self.offset[1]], [0, 0, 1.0]])
+        return off @ self.cam.homography(t)
+
+    def tissue_map(self, t: int, xy: np.ndarray) -> np.ndarray:
+        """u = M_t(p): image points (N, 2) px -> tissue canvas points (N, 2) float64 px."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        D, _ = Deformation.points(self.deform.frame_params(t, self.cam), xy[:, 0], xy[:, 1])
+        w = xy + D
+        a, b, c = _homography_apply(self._tissue_h(t), w[:, 0], w[:, 1])
+        return np.stack([a / c, b / c], axis=1)
+
+    def tissue_jacobian(self, t: int, xy: np.ndarray) -> np.ndarray:
+        """dM_t/dp at image points (N, 2) -> (N, 2, 2) float64 (rows: du, dv)."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        D, J = Deformation.points(self.deform.frame_params(t, self.cam), xy[:, 0], xy[:, 1])
+        w = xy + D
+        hm = self._tissue_h(t)
+        a, b, c = _homography_apply(hm, w[:, 0], w[:, 1])
+        jh = np.empty((len(xy), 2, 2))
+        for i, num in enumerate((a, b)):
+            for j in range(2):
+                jh[:, i, j] = (hm[i, j] * c - num * hm[2, j]) / (c * c)
+        return jh @ (np.eye(2) + J)
+
+    def solve(self, t: int, target: np.ndarray, start: np.ndarray, iters: int = 40) -> tuple[np.ndarray, float]:
+        """Invert M_t: image points p (N, 2) with M_t(p) = target (N, 2), by Newton steps on
+        p + D_t(p) = C_t^-1(target) from `start`. Returns p and the max residual in image px."""
+        hinv = np.linalg.inv(self._tissue_h(t))
+        a, b, c = _homography_apply(hinv, target[:, 0], target[:, 1])
+        goal = np.stack([a / c, b / c], axis=1)
+        fp = self.deform.frame_params(t, self.cam)
+        p = np.array(start, np.float64)
+        for _ in range(iters):
+            D, J = Deformation.points(fp, p[:, 0], p[:, 1])
+            F = p + D - goal
+            A = np.eye(2) + J
+            det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+            step = np.stack([A[:, 1, 1] * F[:, 0] - A[:, 0, 1] * F[:, 1],
+                             A[:, 0, 0] * F[:, 1] - A[:, 1, 0] * F[:, 0]], axis=1) / det[:, None]
+            p = p - step
+            if np.abs(step).max(initial=0) < 1e-11:
+                break
+        # residual measured forward through the full map, converted to image pixels
+        r = self.tissue_map(t, p) - target
+        jinv = np.linalg.inv(self.tissue_jacobian(t, p))
+        res = float(np.abs(np.einsum("nij,nj->ni", jinv, r)).max(initial=0))
+        return p, res
+
+    def track(self, queries_xy: np.ndarray) -> tuple[np.ndarray, float]:
+        """Exact trajectories of frame-0 points (N, 2) -> (T, N, 2) float64 px, max residual px."""
+        target = self.tissue_map(0, queries_xy)
+        out = np.empty((self.T, len(queries_xy), 2))
+        p, worst = np.asarray(queries_xy, np.float64), 0.0
+        for t in range(self.T):
+            p, res = self.solve(t, target, p)
+            out[t] = p
+            worst = max(worst, res)
+        return out, worst
+
+    def grid_maps(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """M_t on the extended pixel grid -> (u, v), each (H, W + pad) float32 tissue px."""
+        dx, dy = Deformation.grid(self.deform.frame_params(t, self.cam), self.xs_ext, self.ys)
+        dx += self.xs_ext[None, :]
+        dy += self.ys[:, None]
+        hm = [[float(v) for v in row] for row in self._tissue_h(t)]
+        c = dx * hm[2][0]
+        c += dy * hm[2][1]
+        c += hm[2][2]
+        np.reciprocal(c, out=c)
+        u = dx * hm[0][0]
+        u += dy * hm[0][1]
+        u += hm[0][2]
+        u *= c
+        v = dx * hm[1][0]
+        v += dy * hm[1][1]
+        v += hm[1][2]
+        v *= c
+        return u, v
+
+    def disparity(self, t: int) -> np.ndarray:
+        """Right-view disparity (H, W) float32 px: right pixel p sees left pixel p + (d, 0)."""
+        return self.inv_depth * _F32(self.fbz[t])
+
+    def instrument_poses(self, t: int) -> list[InstrumentPose]:
+        return [ins.pose(t) for ins in self.instruments] if "instruments" in self.on else []
+
+    def occluded(self, t: int, xy: np.ndarray) -> np.ndarray:
+        """Whether the rounded pixel of each point (N, 2) is covered (alpha > 0.5) at frame t."""
+        r = np.floor(np.asarray(xy, np.float64) + 0.5).astype(_F32)
+        occ = np.zeros(len(r), bool)
+        for pose in self.instrument_poses(t):
+            occ |= Instrument.alpha(pose, r[:, 0], r[:, 1]) > 0.5
+        return occ
+
+    # -- rendering ----------------------------------------------------------------------
+    def _half_vector(self, t: int, shift: float):
+        """Blinn half vector of the moving light and the camera, per pixel -> 3 x (H, W) float32."""
+        W, H = self.W, self.H
+        gs = max(4, int(16 * self.scale))
+        gx = np.linspace(0, W - 1, W // gs + 2)
+        gy = np.linspace(0, H - 1, H // gs + 2)
+        X, Y = np.meshgrid(gx, gy)
+        tau = t / FPS
+        lx = self.light0[0] + _osc_value(self.light[0], tau) - shift
+        ly = self.light0[1] + _osc_value(self.light[1], tau)
+        cx, cy, f = (W - 1) / 2, (H - 1) / 2, self.focal
+        v = np.stack([cx - X, cy - Y, np.full_like(X, f)])
+        l = np.stack([cx + lx - X, cy + ly - Y, np.full_like(X, f)])
+        h = v / np.linalg.norm(v, axis=0) + l / np.linalg.norm(l, axis=0)
+        h /= np.linalg.norm(h, axis=0)
+        return [cv2.resize(c.astype(_F32), (W, H), interpolation=cv2.INTER_LINEAR) for c in h]
+
+    def _view(self, t: int, u: np.ndarray, v: np.ndarray, shift: float, view: int):
+        """Render one view from its tissue maps; `shift` = instrument disparity (px).
+        Returns (H, W, 3) uint8 RGB and the instrument alpha (H, W) float32."""
+        on, W, H = self.on, self.W, self.H
+        rgb = cv2.remap(self.albedo, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        mult = None
+        if on & {"lighting", "specular"}:
+            hgt = cv2.remap(self.height_map, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            gx = cv2.Sobel(hgt, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+            gy = cv2.Sobel(hgt, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+            hx, hy, hz = self._half_vector(t, shift)
+            inv = gx * gx
+            inv += gy * gy
+            inv += 1
+            cv2.sqrt(inv, inv)
+            ndh = hz - gx * hx
+            ndh -= gy * hy
+            ndh /= inv
+            np.clip(ndh, 0, 1, out=ndh)
+            if "lighting" in on:
+                mult = np.clip(1.0 - 2.5 * (1.0 - ndh), 0.45, 1.0)
+            if "specular" in on:
+                spec = cv2.pow(ndh, self.shininess)
+                spec *= self.spec_gain
+                rgb += spec[..., None] * self.spec_colour
+        poses = self.instrument_poses(t)
+        if poses and "shadows" in on:
+            q = 4
+            sx = np.arange(W // q + 1, dtype=_F32) * q + 1.5 - _F32(self.shadow_off[0]) + _F32(shift)
+            sy = np.arange(H // q + 1, dtype=_F32) * q + 1.5 - _F32(self.shadow_off[1])
+            sh = sum(Instrument.alpha(p, sx[None, :], sy[:, None]) for p in poses)
+            sh = cv2.GaussianBlur(np.minimum(sh, 1).astype(_F32), (0, 0), max(0.6, 0.012 * W / q))
+            sh = cv2.resize(sh, ((W // q + 1) * q, (H // q + 1) * q), interpolation=cv2.INTER_LINEAR)[:H, :W]
+            shade = 1.0 - 0.55 * sh
+            mult = shade if mult is None else mult * shade
+        if mult is not None:
+            rgb *= mult[..., None]
+        alpha = np.zeros((H, W), _F32)
+        for p, ins in zip(poses, self.instruments):
+            box = ins.roi(p, W, H, shift)
+            if box is None:
+                continue
+            x0, y0, x1, y1 = box
+            xs = np.arange(x0, x1, dtype=_F32) + _F32(shift)
+            ys = np.arange(y0, y1, dtype=_F32)
+            a, lum, stripe = Instrument.alpha(p, xs[None, :], ys[:, None], shade=True)
+            col = lum[..., None] * ins.metal + 0.12 * self.tissue_colour + stripe[..., None] * _F32(0.85)
+            sub = rgb[y0:y1, x0:x1]
+            sub += a[..., None] * (col - sub)
+            np.maximum(alpha[y0:y1, x0:x1], a, out=alpha[y0:y1, x0:x1])
+        if "smoke" in on:
+            tau = t / FPS
+            dens = sum(pk * math.exp(-(((tau - t0) / w) ** 2)) for t0, w, pk in self.puffs)
+            if dens > 0.005:
+                layers = []
+                for k, canvas in enumerate(self.smoke):
+                    m = np.array([[1, 0, self.sm_w + self.smoke_v[k, 0] * tau],
+                                  [0, 1, self.sm_h + self.smoke_v[k, 1] * tau]])
+                    layers.append(cv2.warpAffine(canvas, m, (self.sm_w, self.sm_h),
+                                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                                 borderMode=cv2.BORDER_REFLECT))
+                s = np.clip(0.5 + 0.35 * (0.7 * layers[0] + 0.5 * layers[1]), 0, 1) * dens
+                s = cv2.resize(s.astype(_F32), (W, H), interpolation=cv2.INTER_LINEAR)[..., None]
+                rgb += s * (self.smoke_colour - rgb)
+        gain = self.gain0
+        if "flicker" in on:
+            gain *= 1 + _osc_value(self.flicker, t / FPS) + self.jitter[t]
+        if "vignetting" in on:
+            rgb *= (self.vignette * _F32(gain))[..., None]
+        elif gain != 1:
+            rgb *= _F32(gain)
+        if "noise" in on:
+            buf = np.empty_like(rgb)
+            cv2.setRNGSeed((self.seed * 7919 + 2 * t + view) % 2147483647)
+            cv2.randn(buf, 0.0, self.noise_sigma)
+            rgb += buf
+        np.maximum(rgb, 0, out=rgb)
+        return cv2.convertScaleAbs(rgb, alpha=255.0), alpha
+
+    def render(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Frame t -> left (H, W, 3) uint8 RGB, right (H, W, 3) uint8 RGB, left instrument
+        alpha (H, W) float32 in [0, 1] (a pixel is occluded where alpha > 0.5)."""
+        u, v = self.grid_maps(t)
+        W = self.W
+        left, alpha = self._view(t, u[:, :W], v[:, :W], 0.0, 0)
+        xr = self.xs[None, :] + self.disparity(t)
+        ur = cv2.remap(u, xr, self.ygrid, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        vr = cv2.remap(v, xr, self.ygrid, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        right, _ = self._view(t, ur, vr, self.fbz[t] / (self.depth_mm * self.inst_depth_ratio), 1)
+        return left, right, alpha
