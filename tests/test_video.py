@@ -31,11 +31,11 @@ def _write_mp4(path: Path, n: int = 10, fps: float = 10, w: int = W, h: int = H,
             wr.write(np.resize(_frame(i), (h, w, 3)) if (w, h) != (W, H) else _frame(i))
 
 
-def _write_faststart_mp4(path: Path, n: int) -> None:
-    """An H.264 mp4 with its index (moov) at the front, as streamed/downloaded files have,
-    so that a truncated copy is still decodable up to the cut."""
+def _write_faststart_mp4(path: Path, n: int, faststart: bool = True) -> None:
+    """An H.264 mp4 of noise frames with its index (moov) at the front (as VideoWriter and
+    streamed files have, so that a truncated copy still decodes up to the cut) or at the end."""
     rng = np.random.default_rng(0)
-    with av.open(str(path), mode="w", format="mp4", options={"movflags": "+faststart"}) as c:
+    with av.open(str(path), mode="w", format="mp4", options={"movflags": "+faststart"} if faststart else {}) as c:
         s = c.add_stream("libx264", rate=Fraction(10))
         s.width, s.height, s.pix_fmt = W, H, "yuv420p"
         s.options = {"crf": "20", "preset": "veryfast"}
@@ -123,9 +123,9 @@ def test_truncated_mp4_yields_decoded_frames_with_warning(tmp_path):
 
 
 def test_truncated_mp4_without_index_is_input_error(tmp_path):
-    # VideoWriter puts the index at the end: a cut file has no index, so no frame decodes
+    # index at the end: a cut file has no index, so no frame decodes
     full = tmp_path / "full.mp4"
-    _write_mp4(full, n=10)
+    _write_faststart_mp4(full, n=10, faststart=False)
     cut = tmp_path / "cut.mp4"
     cut.write_bytes(full.read_bytes()[: full.stat().st_size // 2])
     with pytest.raises(InputError, match="cut.mp4"):

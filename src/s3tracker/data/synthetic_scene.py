@@ -133,8 +133,8 @@ def make_tissue(rng: np.random.Generator, h: int, w: int, scale: float) -> tuple
     for a, k in ((cap, 0.45), (major, 0.8)):
         a = (k * a)[..., None]
         albedo = albedo * (1 - a) + a * vcol * bright[..., None]
-    height = (9.0 * _noise(rng, h, w, 70 * scale) + 2.5 * _noise(rng, h, w, 18 * scale)
-              + 0.8 * _blur(detail, 2 * scale) + 1.5 * major) * scale
+    height = (16.0 * _noise(rng, h, w, 150 * scale) + 1.6 * _noise(rng, h, w, 32 * scale)
+              + 0.3 * _blur(detail, 3 * scale) + 1.0 * major) * scale
     return np.clip(albedo, 0, 1).astype(_F32), height.astype(_F32)
 
 
@@ -411,9 +411,8 @@ class Scene:
         # nuisances (always drawn, so switching one off changes nothing else)
         self.light = [_osc(nui, 2, (0.05 * W, 0.25 * W), (0.05, 0.4)) for _ in range(2)]
         self.light0 = nui.uniform(-0.15, 0.15, 2) * W
-        self.shininess = nui.uniform(30, 70)
-        self.spec_gain = nui.uniform(0.5, 1.0)
-        self.spec_colour = np.array([1.0, 0.97, 0.95], _F32)
+        self.shininess = nui.uniform(60, 160)
+        self.spec_gain = nui.uniform(0.7, 1.2)
         r2 = ((xs[None, :] - W / 2) ** 2 + (ys[:, None] - H / 2) ** 2) / (0.25 * (W * W + H * H))
         rho = nui.uniform(0.8, 1.3)
         self.vignette = (1.0 / (1.0 + r2 / rho ** 2) ** 2).astype(_F32)
@@ -421,7 +420,10 @@ class Scene:
         self.gain0 = nui.uniform(1.0, 1.15)
         self.flicker = _osc(nui, 2, (0.01, 0.04), (0.5, 3.0))
         self.jitter = nui.normal(0, 0.012, self.T)
-        self.noise_sigma = nui.uniform(0.006, 0.018)
+        self.noise_sigma = sigma = nui.uniform(0.006, 0.018)
+        m = 16
+        self.noise_bank = [(nui.standard_normal((H + m, W + m, 3), dtype=_F32) * _F32(sigma)) for _ in range(3)]
+        self.noise_offsets = nui.integers(0, m + 1, (2, self.T, 2))
         n_puffs = int(nui.integers(0, 3))
         dur = max(self.T - 1, 1) / FPS
         self.puffs = [(nui.uniform(0, dur), nui.uniform(0.3, 1.2), nui.uniform(0.25, 0.6)) for _ in range(n_puffs)]
@@ -528,8 +530,9 @@ class Scene:
         return occ
 
     # -- rendering ----------------------------------------------------------------------
-    def _half_vector(self, t: int, shift: float):
-        """Blinn half vector of the moving light and the camera, per pixel -> 3 x (H, W) float32."""
+    def _half_vector(self, t: int, shift: float, shape: tuple[int, int]):
+        """Blinn half vector of the moving light and the camera on a grid of `shape` spanning
+        the frame -> 3 arrays of that shape, float32."""
         W, H = self.W, self.H
         gs = max(4, int(16 * self.scale))
         gx = np.linspace(0, W - 1, W // gs + 2)
@@ -543,33 +546,32 @@ class Scene:
         l = np.stack([cx + lx - X, cy + ly - Y, np.full_like(X, f)])
         h = v / np.linalg.norm(v, axis=0) + l / np.linalg.norm(l, axis=0)
         h /= np.linalg.norm(h, axis=0)
-        return [cv2.resize(c.astype(_F32), (W, H), interpolation=cv2.INTER_LINEAR) for c in h]
+        return [cv2.resize(c.astype(_F32), shape[::-1], interpolation=cv2.INTER_LINEAR) for c in h]
 
     def _view(self, t: int, u: np.ndarray, v: np.ndarray, shift: float, view: int):
         """Render one view from its tissue maps; `shift` = instrument disparity (px).
         Returns (H, W, 3) uint8 RGB and the instrument alpha (H, W) float32."""
         on, W, H = self.on, self.W, self.H
         rgb = cv2.remap(self.albedo, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-        mult = None
-        if on & {"lighting", "specular"}:
-            hgt = cv2.remap(self.height_map, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-            gx = cv2.Sobel(hgt, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-            gy = cv2.Sobel(hgt, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-            hx, hy, hz = self._half_vector(t, shift)
-            inv = gx * gx
-            inv += gy * gy
-            inv += 1
-            cv2.sqrt(inv, inv)
-            ndh = hz - gx * hx
-            ndh -= gy * hy
-            ndh /= inv
-            np.clip(ndh, 0, 1, out=ndh)
+        gain = self.gain0 * (1 + _osc_value(self.flicker, t / FPS) + self.jitter[t] if "flicker" in on else 1.0)
+        vg = self.vignette * _F32(gain) if "vignetting" in on else np.full((H, W), gain, _F32)
+        mult, spec = vg, None
+        if on & {"lighting", "specular"}:  # normals are smooth: shade at half resolution
+            uh, vh = np.ascontiguousarray(u[::2, ::2]), np.ascontiguousarray(v[::2, ::2])
+            hgt = cv2.remap(self.height_map, uh, vh, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            gx = cv2.Sobel(hgt, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 16)
+            gy = cv2.Sobel(hgt, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 16)
+            hx, hy, hz = self._half_vector(t, shift, gx.shape)
+            norm = np.sqrt(gx * gx + gy * gy + 1)
+            ndh = np.clip((hz - gx * hx - gy * hy) / norm, 0, 1)
             if "lighting" in on:
-                mult = np.clip(1.0 - 2.5 * (1.0 - ndh), 0.45, 1.0)
+                m = np.clip(1.0 - 1.6 * (1.0 - ndh), 0.6, 1.0)
+                mult = mult * cv2.resize(m, (W, H), interpolation=cv2.INTER_LINEAR)
             if "specular" in on:
-                spec = cv2.pow(ndh, self.shininess)
-                spec *= self.spec_gain
-                rgb += spec[..., None] * self.spec_colour
+                sp = cv2.pow(ndh, self.shininess)
+                spec = cv2.resize(sp, (W, H), interpolation=cv2.INTER_LINEAR)
+                spec *= vg
+                spec *= _F32(self.spec_gain)
         poses = self.instrument_poses(t)
         if poses and "shadows" in on:
             q = 4
@@ -578,10 +580,10 @@ class Scene:
             sh = sum(Instrument.alpha(p, sx[None, :], sy[:, None]) for p in poses)
             sh = cv2.GaussianBlur(np.minimum(sh, 1).astype(_F32), (0, 0), max(0.6, 0.012 * W / q))
             sh = cv2.resize(sh, ((W // q + 1) * q, (H // q + 1) * q), interpolation=cv2.INTER_LINEAR)[:H, :W]
-            shade = 1.0 - 0.55 * sh
-            mult = shade if mult is None else mult * shade
-        if mult is not None:
-            rgb *= mult[..., None]
+            mult = mult * (1.0 - 0.55 * sh)
+        rgb *= mult[..., None]
+        if spec is not None:
+            rgb += spec[..., None]
         alpha = np.zeros((H, W), _F32)
         for p, ins in zip(poses, self.instruments):
             box = ins.roi(p, W, H, shift)
@@ -592,6 +594,7 @@ class Scene:
             ys = np.arange(y0, y1, dtype=_F32)
             a, lum, stripe = Instrument.alpha(p, xs[None, :], ys[:, None], shade=True)
             col = lum[..., None] * ins.metal + 0.12 * self.tissue_colour + stripe[..., None] * _F32(0.85)
+            col *= vg[y0:y1, x0:x1, None]
             sub = rgb[y0:y1, x0:x1]
             sub += a[..., None] * (col - sub)
             np.maximum(alpha[y0:y1, x0:x1], a, out=alpha[y0:y1, x0:x1])
@@ -608,20 +611,12 @@ class Scene:
                                                  borderMode=cv2.BORDER_REFLECT))
                 s = np.clip(0.5 + 0.35 * (0.7 * layers[0] + 0.5 * layers[1]), 0, 1) * dens
                 s = cv2.resize(s.astype(_F32), (W, H), interpolation=cv2.INTER_LINEAR)[..., None]
-                rgb += s * (self.smoke_colour - rgb)
-        gain = self.gain0
-        if "flicker" in on:
-            gain *= 1 + _osc_value(self.flicker, t / FPS) + self.jitter[t]
-        if "vignetting" in on:
-            rgb *= (self.vignette * _F32(gain))[..., None]
-        elif gain != 1:
-            rgb *= _F32(gain)
+                rgb += s * (self.smoke_colour * vg[..., None] - rgb)
         if "noise" in on:
-            buf = np.empty_like(rgb)
-            cv2.setRNGSeed((self.seed * 7919 + 2 * t + view) % 2147483647)
-            cv2.randn(buf, 0.0, self.noise_sigma)
-            rgb += buf
-        np.maximum(rgb, 0, out=rgb)
+            k = (2 * t + view) % len(self.noise_bank)
+            oy, ox = self.noise_offsets[view][t]
+            rgb += self.noise_bank[k][oy:oy + H, ox:ox + W]
+        # tiny negative values (noise on the darkest vessels) fold to +; not visible
         return cv2.convertScaleAbs(rgb, alpha=255.0), alpha
 
     def render(self, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -165,7 +165,7 @@ class VideoWriter:
 
     def __init__(self, path: str | Path, fps: float, width: int, height: int, crf: int = 20):
         self.path = Path(path)
-        self._container = av.open(str(self.path), mode="w", format="mp4")
+        self._container = av.open(str(self.path), mode="w", format="mp4", options={"movflags": "+faststart"})
         self._stream = self._container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))
         self.width, self.height = width - width % 2, height - height % 2
         self._stream.width, self._stream.height = self.width, self.height

@@ -70,7 +70,7 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
         pred_end = result.tracks[-1, :n]
         distances.append(stir_clip_distances(pred_end, clip.end_points, width=video.width))
         control.append(stir_control_distances(clip.start_points, clip.end_points, width=video.width))
-        positions[clip.name] = pred_end
+        positions[str(clip.seq_dir)] = pred_end
         if clip.dense_gt is not None:
             gt = clip.dense_gt
             t = min(len(result.tracks), len(gt["tracks"]))
