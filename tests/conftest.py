@@ -25,7 +25,7 @@ def write_moving_video(path: Path, frames: int = 12, width: int = 96, height: in
     big = texture(height + 40, width + 40 + int(step * frames) + 2)
     with VideoWriter(path, 25, width, height, crf=10) as w:
         for t in range(frames):
-            m = np.float32([[1, 0, -step * t], [0, 1, 0]])
+            m = np.float32([[1, 0, step * t], [0, 1, 0]])
             w.write(cv2.warpAffine(big, m, (big.shape[1], big.shape[0]))[20:20 + height, 20:20 + width])
     return path
 

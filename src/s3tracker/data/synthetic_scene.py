@@ -133,7 +133,7 @@ def make_tissue(rng: np.random.Generator, h: int, w: int, scale: float) -> tuple
     for a, k in ((cap, 0.45), (major, 0.8)):
         a = (k * a)[..., None]
         albedo = albedo * (1 - a) + a * vcol * bright[..., None]
-    height = (16.0 * _noise(rng, h, w, 150 * scale) + 1.6 * _noise(rng, h, w, 32 * scale)
+    height = (16.0 * _noise(rng, h, w, 150 * scale) + 1.2 * _noise(rng, h, w, 20 * scale)
               + 0.3 * _blur(detail, 3 * scale) + 1.0 * major) * scale
     return np.clip(albedo, 0, 1).astype(_F32), height.astype(_F32)
 
@@ -181,6 +181,16 @@ class Camera:
         post = np.array([[cs, -sn, cx + _osc_value(self.tx, tau)], [sn, cs, cy + _osc_value(self.ty, tau)],
                          [0, 0, 1.0]])
         return post @ pre
+
+
+def _outer_sum(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """sum_k a[k] (outer) b[k]: (K, h), (K, w) -> (h, w) float32, as row-block matmuls (small
+    BLAS calls stay single-threaded, which is much faster on a busy 2-core machine)."""
+    at = np.ascontiguousarray(a.T)
+    out = np.empty((a.shape[1], b.shape[1]), _F32)
+    for i in range(0, len(at), 32):
+        np.matmul(at[i:i + 32], b, out=out[i:i + 32])
+    return out
 
 
 class Deformation:
@@ -237,9 +247,8 @@ class Deformation:
         cx, cy, sg, ax, ay, r = (fp[:, i:i + 1] for i in range(6))
         X, Y = xs[None, :] - cx, ys[None, :] - cy
         gX, gY = np.exp(-X * X / (2 * sg * sg)), np.exp(-Y * Y / (2 * sg * sg))
-        dx = np.concatenate([gY * ax, gY * r]).T @ np.concatenate([gX, X * gX])
-        dy = np.concatenate([gY * ay, Y * gY * r]).T @ np.concatenate([gX, gX])
-        return dx, dy
+        return (_outer_sum(np.concatenate([gY * ax, gY * r]), np.concatenate([gX, X * gX])),
+                _outer_sum(np.concatenate([gY * ay, Y * gY * r]), np.concatenate([gX, gX])))
 
     @staticmethod
     def points(fp: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -276,7 +285,7 @@ class Instrument:
 
     def __init__(self, rng: np.random.Generator, width: int, height: int, frames: int):
         w, h = width, height
-        self.r = rng.uniform(0.022, 0.036) * w
+        self.r = rng.uniform(0.03, 0.05) * w
         side = rng.integers(4)
         u = rng.uniform(0.15, 0.85)
         pad = 0.08 * w
@@ -411,13 +420,13 @@ class Scene:
         # nuisances (always drawn, so switching one off changes nothing else)
         self.light = [_osc(nui, 2, (0.05 * W, 0.25 * W), (0.05, 0.4)) for _ in range(2)]
         self.light0 = nui.uniform(-0.15, 0.15, 2) * W
-        self.shininess = nui.uniform(60, 160)
-        self.spec_gain = nui.uniform(0.7, 1.2)
+        self.shininess = nui.uniform(150, 400)
+        self.spec_gain = nui.uniform(0.8, 1.3)
         r2 = ((xs[None, :] - W / 2) ** 2 + (ys[:, None] - H / 2) ** 2) / (0.25 * (W * W + H * H))
-        rho = nui.uniform(0.8, 1.3)
+        rho = nui.uniform(1.0, 1.6)
         self.vignette = (1.0 / (1.0 + r2 / rho ** 2) ** 2).astype(_F32)
         self.vignette /= float(self.vignette.max())
-        self.gain0 = nui.uniform(1.0, 1.15)
+        self.gain0 = nui.uniform(1.15, 1.35)
         self.flicker = _osc(nui, 2, (0.01, 0.04), (0.5, 3.0))
         self.jitter = nui.normal(0, 0.012, self.T)
         self.noise_sigma = sigma = nui.uniform(0.006, 0.018)
@@ -426,11 +435,11 @@ class Scene:
         self.noise_offsets = nui.integers(0, m + 1, (2, self.T, 2))
         n_puffs = int(nui.integers(0, 3))
         dur = max(self.T - 1, 1) / FPS
-        self.puffs = [(nui.uniform(0, dur), nui.uniform(0.3, 1.2), nui.uniform(0.25, 0.6)) for _ in range(n_puffs)]
+        self.puffs = [(nui.uniform(0, dur), nui.uniform(0.3, 1.2), nui.uniform(0.15, 0.4)) for _ in range(n_puffs)]
         self.sm_h, self.sm_w = max(8, H // 8), max(8, W // 8)
         self.smoke = [_noise(nui, 3 * self.sm_h, 3 * self.sm_w, c * self.sm_w / 160) for c in (24, 9)]
         self.smoke_v = nui.uniform(-0.2, 0.2, (2, 2)) * self.sm_w
-        self.smoke_colour = np.array(nui.uniform([0.78, 0.74, 0.72], [0.9, 0.88, 0.86]), _F32)
+        self.smoke_grey = _F32(nui.uniform(0.75, 0.9))
 
     # -- geometry -----------------------------------------------------------------------
     def _tissue_h(self, t: int) -> np.ndarray:
@@ -565,7 +574,7 @@ class Scene:
             norm = np.sqrt(gx * gx + gy * gy + 1)
             ndh = np.clip((hz - gx * hx - gy * hy) / norm, 0, 1)
             if "lighting" in on:
-                m = np.clip(1.0 - 1.6 * (1.0 - ndh), 0.6, 1.0)
+                m = np.clip(1.0 - 1.2 * (1.0 - ndh), 0.7, 1.0)
                 mult = mult * cv2.resize(m, (W, H), interpolation=cv2.INTER_LINEAR)
             if "specular" in on:
                 sp = cv2.pow(ndh, self.shininess)
@@ -581,9 +590,10 @@ class Scene:
             sh = cv2.GaussianBlur(np.minimum(sh, 1).astype(_F32), (0, 0), max(0.6, 0.012 * W / q))
             sh = cv2.resize(sh, ((W // q + 1) * q, (H // q + 1) * q), interpolation=cv2.INTER_LINEAR)[:H, :W]
             mult = mult * (1.0 - 0.55 * sh)
-        rgb *= mult[..., None]
-        if spec is not None:
-            rgb += spec[..., None]
+        if mult is vg:
+            mult = vg.copy()
+        # instruments: blend their colour (lit by the vignetted light only) into the albedo
+        # and make the tissue multiplier / highlights pass through them
         alpha = np.zeros((H, W), _F32)
         for p, ins in zip(poses, self.instruments):
             box = ins.roi(p, W, H, shift)
@@ -594,13 +604,17 @@ class Scene:
             ys = np.arange(y0, y1, dtype=_F32)
             a, lum, stripe = Instrument.alpha(p, xs[None, :], ys[:, None], shade=True)
             col = lum[..., None] * ins.metal + 0.12 * self.tissue_colour + stripe[..., None] * _F32(0.85)
-            col *= vg[y0:y1, x0:x1, None]
             sub = rgb[y0:y1, x0:x1]
             sub += a[..., None] * (col - sub)
+            m = mult[y0:y1, x0:x1]
+            m += a * (vg[y0:y1, x0:x1] - m)
+            if spec is not None:
+                spec[y0:y1, x0:x1] *= 1 - a
             np.maximum(alpha[y0:y1, x0:x1], a, out=alpha[y0:y1, x0:x1])
+        add = spec
         if "smoke" in on:
             tau = t / FPS
-            dens = sum(pk * math.exp(-(((tau - t0) / w) ** 2)) for t0, w, pk in self.puffs)
+            dens = min(0.5, sum(pk * math.exp(-(((tau - t0) / w) ** 2)) for t0, w, pk in self.puffs))
             if dens > 0.005:
                 layers = []
                 for k, canvas in enumerate(self.smoke):
@@ -609,9 +623,16 @@ class Scene:
                     layers.append(cv2.warpAffine(canvas, m, (self.sm_w, self.sm_h),
                                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                                  borderMode=cv2.BORDER_REFLECT))
-                s = np.clip(0.5 + 0.35 * (0.7 * layers[0] + 0.5 * layers[1]), 0, 1) * dens
-                s = cv2.resize(s.astype(_F32), (W, H), interpolation=cv2.INTER_LINEAR)[..., None]
-                rgb += s * (self.smoke_colour * vg[..., None] - rgb)
+                s = np.clip(0.5 + 0.35 * (0.7 * layers[0] + 0.5 * layers[1]), 0, 1) * _F32(dens)
+                s = cv2.resize(s.astype(_F32), (W, H), interpolation=cv2.INTER_LINEAR)
+                keep = 1 - s
+                mult *= keep
+                smoke = s * vg
+                smoke *= self.smoke_grey
+                add = smoke if add is None else add * keep + smoke
+        rgb *= mult[..., None]
+        if add is not None:
+            rgb += add[..., None]
         if "noise" in on:
             k = (2 * t + view) % len(self.noise_bank)
             oy, ox = self.noise_offsets[view][t]

@@ -1,0 +1,99 @@
+"""The command line: track, evaluate, make-data, and bad input (one line, exit 2, no output)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from s3tracker.cli import main
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "s3tracker", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_track_writes_npz_and_overlay(moving_video, tmp_path):
+    q = tmp_path / "q.csv"
+    q.write_text("t,x,y\n0,40,40\n3,50.5,30\n")
+    out, ov = tmp_path / "t.npz", tmp_path / "o.mp4"
+    assert main(["track", str(moving_video), "--queries", str(q), "--output", str(out), "--overlay", str(ov),
+                 "--tracker", "lk"]) == 0
+    with np.load(out) as z:
+        assert z["tracks"].dtype == np.float32 and z["tracks"].shape == (12, 2, 2)
+        assert z["visible"].dtype == bool and z["visible"].shape == (12, 2)
+        assert z["queries"].shape == (2, 3) and z["latency_ms"].shape == (12,)
+        assert not z["visible"][:3, 1].any() and z["visible"][3, 1]
+        # the texture moves 1.5 px per frame to the right
+        assert abs(z["tracks"][-1, 0, 0] - (40 + 1.5 * 11)) < 1.0
+    assert ov.stat().st_size > 0
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing-video", "no such video"),
+    ("corrupt-video", "cannot decode video"),
+    ("empty-queries", "empty"),
+    ("bad-header", "header"),
+    ("outside", "outside"),
+    ("past-end", "frame"),
+    ("unknown-tracker", "unknown tracker"),
+    ("bad-checkpoint", "checkpoint"),
+    ("no-output-folder", "output folder does not exist"),
+])
+def test_bad_input_is_one_line_exit_2_and_no_output(case, message, moving_video, tmp_path):
+    video, q = str(moving_video), tmp_path / "q.csv"
+    q.write_text("t,x,y\n0,10,10\n")
+    out = tmp_path / "out.npz"
+    out.write_bytes(b"previous result")            # must survive a failed run
+    extra = ["--tracker", "lk"]
+    if case == "missing-video":
+        video = str(tmp_path / "nope.mp4")
+    elif case == "corrupt-video":
+        (tmp_path / "bad.mp4").write_bytes(b"\x00\x01garbage" * 100)
+        video = str(tmp_path / "bad.mp4")
+    elif case == "empty-queries":
+        q.write_text("")
+    elif case == "bad-header":
+        q.write_text("frame,x,y\n0,1,1\n")
+    elif case == "outside":
+        q.write_text("t,x,y\n0,500,10\n")
+    elif case == "past-end":
+        q.write_text("t,x,y\n99,10,10\n")
+    elif case == "unknown-tracker":
+        extra = ["--tracker", "raft"]
+    elif case == "bad-checkpoint":
+        (tmp_path / "w.safetensors").write_bytes(b"nonsense")
+        extra = ["--tracker", "s3", "--checkpoint", str(tmp_path / "w.safetensors")]
+    elif case == "no-output-folder":
+        out = tmp_path / "missing" / "out.npz"
+    proc = _run("track", video, "--queries", str(q), "--output", str(out), *extra)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("s3tracker: error:") and message in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    if case != "no-output-folder":
+        assert out.read_bytes() == b"previous result"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.")]     # no temporary left
+
+
+def test_evaluate_zero_equals_the_control(tmp_path):
+    from s3tracker.data.synthetic import make_dataset
+
+    make_dataset(tmp_path / "ds", clips=2, frames=6, width=160, height=128, seed=1000, points=12, progress=False)
+    js = tmp_path / "zero.json"
+    assert main(["evaluate", str(tmp_path / "ds"), "--tracker", "zero", "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    assert res["stir"] == res["stir_control"]
+    assert res["tapvid"]["occlusion_accuracy"] is not None
+    pos = json.loads((tmp_path / "zero_positions.json").read_text())
+    assert len(pos) == 2 and all(len(v) > 0 for v in pos.values())
+    js2 = tmp_path / "lk.json"
+    assert main(["evaluate", str(tmp_path / "ds"), "--tracker", "lk", "--json", str(js2)]) == 0
+    assert json.loads(js2.read_text())["stir"]["delta_avg"] >= res["stir"]["delta_avg"]
+
+
+def test_help_on_every_subcommand():
+    for sub in ("track", "evaluate", "make-data", "train"):
+        proc = _run(sub, "--help")
+        assert proc.returncode == 0 and "usage" in proc.stdout
