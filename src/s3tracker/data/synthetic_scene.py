@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import cv2
@@ -53,11 +54,11 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
 
 def _noise(rng: np.random.Generator, h: int, w: int, cell: float) -> np.ndarray:
     """Smooth random field with feature size `cell` px -> (h, w) float32, zero mean, unit std."""
-    cell = max(cell, 1.0)
-    gh, gw = int(h / cell) + 4, int(w / cell) + 4
-    g = rng.standard_normal((gh, gw)).astype(_F32)
-    big = cv2.resize(g, (int(gw * cell), int(gh * cell)), interpolation=cv2.INTER_CUBIC)
-    o = int(cell)
+    step = max(cell / 2, 1.0)  # white noise on a grid of half the feature size, blurred: isotropic
+    gh, gw = int(h / step) + 8, int(w / step) + 8
+    g = cv2.GaussianBlur(rng.standard_normal((gh, gw)).astype(_F32), (0, 0), 1.0 if step > 1 else cell / 2)
+    big = cv2.resize(g, (int(gw * step), int(gh * step)), interpolation=cv2.INTER_CUBIC) if step > 1 else g
+    o = int(4 * step)
     out = big[o:o + h, o:o + w]
     return (out - out.mean()) / (out.std() + 1e-6)
 
@@ -121,7 +122,7 @@ def make_tissue(rng: np.random.Generator, h: int, w: int, scale: float) -> tuple
     detail = 0.55 * pic + 0.35 * mid + 0.12 * fine
     fat = 1.0 / (1.0 + np.exp(-3.0 * (low - rng.uniform(0.3, 1.2))))
     pink = np.array(rng.uniform([0.72, 0.30, 0.28], [0.86, 0.42, 0.40]), _F32)
-    yellow = np.array(rng.uniform([0.84, 0.56, 0.32], [0.92, 0.68, 0.44]), _F32)
+    yellow = np.array(rng.uniform([0.9, 0.62, 0.40], [0.97, 0.72, 0.5]), _F32)
     base = pink + fat[..., None] * (yellow - pink)
     bright = np.clip(0.74 + 0.11 * detail + 0.06 * _noise(rng, h, w, 140 * scale), 0.3, 1.1)
     albedo = base * bright[..., None]
@@ -223,7 +224,7 @@ class Deformation:
         self.p = p
 
     @staticmethod
-    def _row(rng, w, h, sig, amp, rad, freq):
+    def _row(rng: np.random.Generator, w: int, h: int, sig: float, amp: float, rad: float, freq: float) -> list:
         ang = rng.uniform(0, 2 * math.pi)
         return [rng.uniform(-0.1, 1.1) * w, rng.uniform(-0.1, 1.1) * h, sig,
                 amp * math.cos(ang), amp * math.sin(ang), rad, freq, rng.uniform(0, 2 * math.pi)]
@@ -289,7 +290,7 @@ class Instrument:
         side = rng.integers(4)
         u = rng.uniform(0.15, 0.85)
         pad = 0.08 * w
-        self.e = np.array([[u * w, -pad], [w + pad, u * h], [u * w, h + pad], [-pad, u * h]][side])
+        self.e = np.array([[u * w, -pad], [w + pad, u * h], [u * w, h + pad], [-pad, u * h]][side], float)
         target = np.array([rng.uniform(0.3, 0.7) * w, rng.uniform(0.3, 0.7) * h])
         v = target - self.e
         self.a0 = math.atan2(v[1], v[0])
@@ -297,9 +298,9 @@ class Instrument:
         self.swing = _osc(rng, 2, (0.03, 0.15), (0.1, 0.5))
         # insertion: starts outside or part-way in, sweeps in (and sometimes back out)
         dur = max(frames - 1, 1) / FPS
-        self.l0 = rng.uniform(-0.1, 0.6) * self.dist
+        self.l0 = rng.uniform(0.1, 0.6) * self.dist
         self.lv = rng.uniform(0.2, 0.8) * self.dist / max(dur, 1.0)
-        self.lo = _osc(rng, 1, (0.05 * self.dist, 0.2 * self.dist), (0.1, 0.4))
+        self.lo = _osc(rng, 1, (0.03 * self.dist, 0.12 * self.dist), (0.1, 0.4))
         self.jf, self.jp = rng.uniform(0.3, 1.0), rng.uniform(0, 2 * math.pi)
         self.metal = np.array(rng.uniform([0.55, 0.57, 0.6], [0.75, 0.77, 0.8]), _F32)
 
@@ -318,8 +319,9 @@ class Instrument:
 
     @staticmethod
     def alpha(p: InstrumentPose, x: np.ndarray, y: np.ndarray, shade: bool = False):
-        """Coverage in [0, 1] at pixel coordinates x, y (float32, broadcastable); with
-        `shade`, also the RGB colour (..., 3). Arithmetic only, so it is shape-independent."""
+        """Coverage in [0, 1] at pixel coordinates x, y (float32, broadcastable) -> float32
+        array; with `shade`, (coverage, metal luminance, highlight stripe). The coverage uses
+        arithmetic only, so a pixel gets the same value on a grid and as a single point."""
         f = _F32
         X, Y = x - f(p.ex), y - f(p.ey)
         a = X * f(p.dx) + Y * f(p.dy)  # along the shaft
@@ -351,7 +353,7 @@ class Instrument:
             stripe = np.where(cov > shaft, stripe * f(0.3), stripe)
         return out, lum, stripe
 
-    def roi(self, p: InstrumentPose, width: int, height: int, shift: float = 0.0):
+    def roi(self, p: InstrumentPose, width: int, height: int, shift: float = 0.0) -> tuple[int, int, int, int] | None:
         """Bounding box (x0, y0, x1, y1) of the instrument clipped to the frame, or None."""
         tip = np.array([p.ex + p.dx * p.length, p.ey + p.dy * p.length]) - [shift, 0]
         e = np.array([p.ex, p.ey]) - [shift, 0]
@@ -362,7 +364,8 @@ class Instrument:
 
 
 # ----------------------------------------------------------------------------- scene
-def _homography_apply(hm: np.ndarray, x: np.ndarray, y: np.ndarray):
+def _homography_apply(hm: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Homogeneous numerators and denominator (a, b, c) of hm @ (x, y, 1)."""
     a = hm[0, 0] * x + hm[0, 1] * y + hm[0, 2]
     b = hm[1, 0] * x + hm[1, 1] * y + hm[1, 2]
     c = hm[2, 0] * x + hm[2, 1] * y + hm[2, 2]
@@ -374,7 +377,7 @@ class Scene:
     its renderer. Geometry and texture depend on `seed` only; `nuisances` only switches
     the listed effects (names in `NUISANCES`) on, without changing anything else."""
 
-    def __init__(self, seed: int, frames: int, width: int, height: int, nuisances=NUISANCES):
+    def __init__(self, seed: int, frames: int, width: int, height: int, nuisances: Collection[str] = NUISANCES):
         if frames < 1 or width < 32 or height < 32:
             raise ValueError(f"need frames >= 1 and a size of at least 32x32, got {frames} frames, {width}x{height}")
         self.seed, self.T, self.W, self.H = int(seed), int(frames), int(width), int(height)
@@ -383,7 +386,9 @@ class Scene:
             raise ValueError(f"unknown nuisances {sorted(unknown)}; choose from {NUISANCES}")
         self.on = frozenset(nuisances)
         self.scale = sc = width / 1280.0
-        motion, tissue, tools, nui = (np.random.default_rng(s) for s in np.random.SeedSequence(self.seed).spawn(4))
+        seqs = np.random.SeedSequence(self.seed).spawn(5)
+        motion, tissue, tools, nui = (np.random.default_rng(s) for s in seqs[:4])
+        self.query_seq = seqs[4]
         W, H = self.W, self.H
         self.cam = Camera(motion, W, H)
         self.deform = Deformation(motion, W, H)
@@ -391,10 +396,9 @@ class Scene:
         self.focal = 0.85 * W
         self.baseline_mm = float(motion.uniform(4.0, 5.5))
         self.depth_mm = float(motion.uniform(70.0, 120.0))
-        tilt = motion.uniform(-0.15, 0.15, 2)
+        self.tilt = motion.uniform(-0.15, 0.15, 2)
         xs, ys = np.arange(W, dtype=_F32), np.arange(H, dtype=_F32)
-        z = self.depth_mm * (1 + tilt[0] * (xs[None, :] - W / 2) / W + tilt[1] * (ys[:, None] - H / 2) / H)
-        self.inv_depth = (1.0 / z).astype(_F32)
+        self.inv_depth = self.inverse_depth(xs[None, :], ys[:, None]).astype(_F32)
         zooms = [self.cam.zoom(t) for t in range(self.T)]
         self.fbz = [self.focal * self.baseline_mm * zm for zm in zooms]  # disparity = fbz * inv_depth
         pad = int(math.ceil(max(self.fbz) * float(self.inv_depth.max()))) + 2
@@ -522,6 +526,32 @@ class Scene:
         v += hm[1][2]
         v *= c
         return u, v
+
+    def inverse_depth(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """1 / depth (1/mm) of the tissue seen at right-view pixel (x, y) (a tilted plane)."""
+        return 1.0 / (self.depth_mm * (1 + self.tilt[0] * (x - self.W / 2) / self.W
+                                       + self.tilt[1] * (y - self.H / 2) / self.H))
+
+    def left_to_right(self, t: int, xy: np.ndarray) -> np.ndarray:
+        """Left-view points (N, 2) -> the right-view pixels (N, 2) seeing the same tissue."""
+        xy = np.asarray(xy, np.float64)
+        xr = xy[:, 0].copy()
+        for _ in range(30):
+            xr = xy[:, 0] - self.fbz[t] * self.inverse_depth(xr, xy[:, 1])
+        return np.stack([xr, xy[:, 1]], axis=1)
+
+    def instrument_alpha(self, t: int, always: bool = False) -> np.ndarray:
+        """Left-view instrument coverage (H, W) float32 at frame t; with `always`, also when
+        instruments are switched off (their geometry exists either way)."""
+        alpha = np.zeros((self.H, self.W), _F32)
+        poses = [i.pose(t) for i in self.instruments] if always else self.instrument_poses(t)
+        for p, ins in zip(poses, self.instruments):
+            box = ins.roi(p, self.W, self.H)
+            if box is not None:
+                x0, y0, x1, y1 = box
+                a = Instrument.alpha(p, np.arange(x0, x1, dtype=_F32)[None, :], np.arange(y0, y1, dtype=_F32)[:, None])
+                np.maximum(alpha[y0:y1, x0:x1], a, out=alpha[y0:y1, x0:x1])
+        return alpha
 
     def disparity(self, t: int) -> np.ndarray:
         """Right-view disparity (H, W) float32 px: right pixel p sees left pixel p + (d, 0)."""
