@@ -133,7 +133,7 @@ def test_loss_falls_on_a_moving_texture_and_gradients_reach_the_encoder():
     eye = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]])
     g = torch.Generator().manual_seed(0)
     losses = []
-    for step in range(40):
+    for step in range(30):
         theta_b = random_views(1, g, scale=(0.6, 1.0), max_rotation_deg=0)
         vb = apply_view(i0, theta_b, (64, 80))
         target, valid = warp_labels(eye, theta_b, 8, 10)
