@@ -24,8 +24,8 @@ def _size(text: str) -> tuple[int, int]:
 def _tracker_options(args: argparse.Namespace) -> dict:
     """--checkpoint and --device, which only the model tracker takes."""
     opts = {k: v for k in ("checkpoint", "device") if (v := getattr(args, k, None))}
-    if opts and args.tracker != "s3":
-        raise InputError(f"--{'/--'.join(opts)} applies to --tracker s3 only")
+    if opts and not args.tracker.startswith("s3"):
+        raise InputError(f"--{'/--'.join(opts)} applies to the s3 trackers only")
     return opts
 
 
@@ -34,7 +34,7 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     from s3tracker.data.queries import grid_queries, read_queries
     from s3tracker.data.video import open_video
-    from s3tracker.errors import atomic_output
+    from s3tracker.errors import atomic_output, check_writable
     from s3tracker.tracking import make_tracker
     from s3tracker.tracking.overlay import write_overlay
 
@@ -45,9 +45,13 @@ def cmd_track(args: argparse.Namespace) -> int:
         queries = grid_queries(args.grid, video.width, video.height)
     tracker = make_tracker(args.tracker, **_tracker_options(args))
     for out in filter(None, (args.output, args.overlay)):
-        with atomic_output(out):   # fail now, before tracking, if an output cannot be written
-            pass
-    result = tracker.track(video, queries, progress=True, total=len(video))
+        check_writable(out)        # fail now, before tracking, if an output cannot be written
+    result = tracker.track(video, queries, progress=sys.stderr.isatty())
+    late = np.flatnonzero(queries[:, 0] >= len(result.tracks))
+    if len(late):                  # a truncated file decoded fewer frames than its index promised
+        k = int(late[0])
+        raise InputError(f"query {k} has t = {queries[k, 0]:g}, but only {len(result.tracks)} frames of "
+                         f"{args.video} could be decoded")
     with atomic_output(args.output) as tmp, open(tmp, "wb") as f:
         np.savez(f, tracks=result.tracks, visible=result.visible, queries=queries.astype(np.float32),
                  latency_ms=result.latency_ms)
@@ -63,7 +67,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from s3tracker.eval.evaluate import evaluate
 
     evaluate(args.dataset, args.tracker, args.json, tracker_options=_tracker_options(args),
-             max_clips=args.max_clips)
+             max_clips=args.max_clips, progress=sys.stderr.isatty())
     return 0
 
 
@@ -87,7 +91,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     opts = TrainOptions(data=args.data, out=args.out, config=args.config, steps=args.steps,
                         batch_size=args.batch_size, size=size, gap=args.gap, lr=args.lr, seed=args.seed,
                         checkpoint_every=args.checkpoint_every, val_every=args.val_every,
-                        crop_bottom=args.crop_bottom, resume=args.resume, device=args.device or "auto")
+                        crop_bottom=args.crop_bottom, resume=args.resume, device=args.device or "auto",
+                        progress=sys.stderr.isatty())
     path = train(opts)
     print(f"weights: {path}")
     return 0

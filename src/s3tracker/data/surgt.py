@@ -91,7 +91,7 @@ def _load_yaml(path: Path, loader: type, what: str) -> Any:
         where = f"line {mark.line + 1}: " if mark is not None else ""
         problem = getattr(exc, "problem", None) or exc.__class__.__name__
         raise InputError(f"{path}: {where}invalid YAML ({problem})") from None
-    except (ValueError, TypeError, KeyError, RecursionError) as exc:
+    except (ValueError, TypeError, KeyError, RecursionError, OverflowError) as exc:   # e.g. rows: .inf
         raise InputError(f"{path}: malformed {what} ({exc})") from None
 
 
@@ -150,7 +150,10 @@ def _as_box(path: Path, frame: int, v: Any) -> np.ndarray:
     if (not isinstance(v, list) or len(v) != 4
             or any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in v)):
         raise InputError(f"{path}: frame {frame}: a box must be [u, v, width, height], found {v!r}"[:200])
-    box = np.asarray(v, dtype=np.float64)
+    try:
+        box = np.asarray(v, dtype=np.float64)
+    except OverflowError:   # an integer too large for a float
+        box = np.full(4, np.inf)
     if not np.all(np.isfinite(box)):
         raise InputError(f"{path}: frame {frame}: box values must be finite")
     return box
@@ -179,7 +182,7 @@ def read_keypoint_gt(path: str | os.PathLike) -> SurgtKeypoint:
     if isinstance(data, dict):
         try:
             items = {int(k): v for k, v in data.items()}
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):   # OverflowError: a key .inf
             raise InputError(f"{path}: frame keys must be frame numbers") from None
         if any(k < 0 or k > 10_000_000 for k in items):
             raise InputError(f"{path}: frame numbers must be in [0, 10000000]")
@@ -343,7 +346,7 @@ def read_surgt(case_dir: str | os.PathLike) -> SurgtCase:
     if res is not None:
         try:
             iw, ih = int(res["width"]), int(res["height"])
-        except (TypeError, KeyError, ValueError):
+        except (TypeError, KeyError, ValueError, OverflowError):
             raise InputError(f"{info_path}: resolution must hold integer width and height") from None
         if (iw, ih) != (view_w, view_h):
             raise InputError(f"{info_path}: resolution {iw}x{ih} does not match the video "

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from s3tracker.data.stir import find_stir_clips, write_positions_json
 from s3tracker.data.video import open_video
-from s3tracker.errors import atomic_output
+from s3tracker.errors import atomic_output, check_writable
 from s3tracker.eval.metrics import (latency_summary, mean_metrics, stir_clip_distances,
                                     stir_control_distances, stir_summary, tapvid_metrics)
 from s3tracker.tracking import make_tracker
@@ -56,8 +56,7 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
     clips = find_stir_clips(dataset)[:max_clips]
     tracker = make_tracker(tracker_name, **(tracker_options or {}))
     for out in (json_path, positions_path(json_path)):
-        with atomic_output(out):      # fail before the long work if an output cannot be written
-            pass
+        check_writable(out)           # fail before the long work if an output cannot be written
     distances, control, tapvid, latencies, positions = [], [], [], [], {}
     for clip in tqdm(clips, desc=f"evaluate[{tracker_name}]", unit="clip", disable=not progress):
         video = open_video(clip.video)
@@ -65,7 +64,7 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
         queries = [start]
         if clip.dense_gt is not None:
             queries.append(np.asarray(clip.dense_gt["queries"], dtype=np.float64))
-        result = tracker.track(video, np.concatenate(queries), progress=progress, total=len(video))
+        result = tracker.track(video, np.concatenate(queries), progress=progress)
         n = len(start)
         pred_end = result.tracks[-1, :n]
         distances.append(stir_clip_distances(pred_end, clip.end_points, width=video.width))

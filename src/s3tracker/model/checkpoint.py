@@ -2,7 +2,9 @@
 
 Tensors are named `model.<param>` for the network and anything else (optimiser moments,
 RNG state) under its own prefix. The metadata holds `format` (FORMAT_VERSION), `kind`,
-`config` (ModelConfig as JSON) and `meta` (free JSON: step, training options...).
+`config` (the model's config as JSON: a ModelConfig for kind "s3net", or any dataclass with
+`to_dict`/`from_dict` that the reader names, e.g. VisibilityConfig for kind "visibility")
+and `meta` (free JSON: step, training options...).
 """
 
 from __future__ import annotations
@@ -40,9 +42,10 @@ def save_checkpoint(path: str | os.PathLike, config: ModelConfig, model_state: d
     return path
 
 
-def read_checkpoint(path: str | os.PathLike, kind: str = "s3net"
+def read_checkpoint(path: str | os.PathLike, kind: str = "s3net", config_type: type = ModelConfig
                     ) -> tuple[ModelConfig, dict[str, torch.Tensor], dict[str, torch.Tensor], dict]:
-    """-> (config, model state, other tensors, meta). `InputError` for a missing, corrupt,
+    """-> (config, model state, other tensors, meta). `config_type.from_dict` parses the
+    config (ModelConfig unless the kind has its own). `InputError` for a missing, corrupt,
     foreign or future-format file, or one of another kind."""
     path = Path(path)
     if not path.is_file():
@@ -58,9 +61,9 @@ def read_checkpoint(path: str | os.PathLike, kind: str = "s3net"
     if metadata.get("kind") != kind:
         raise InputError(f"checkpoint {path} holds a '{metadata.get('kind')}' model, expected '{kind}'")
     try:
-        config = ModelConfig.from_dict(json.loads(metadata["config"]))
+        config = config_type.from_dict(json.loads(metadata["config"]))
         meta = json.loads(metadata.get("meta", "{}"))
-    except (KeyError, TypeError, json.JSONDecodeError) as exc:
+    except (KeyError, TypeError, ValueError, RecursionError) as exc:   # JSONDecodeError is a ValueError
         raise InputError(f"checkpoint {path} has an unreadable config ({exc})") from None
     model = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
     other = {k: v for k, v in tensors.items() if not k.startswith("model.")}

@@ -31,17 +31,40 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
+        """Parse a checkpoint's config, checking every field's type and range (so a corrupt or
+        hostile file cannot ask for a network of absurd size); `InputError` otherwise."""
+        if not isinstance(d, dict):
+            raise InputError(f"checkpoint config must be a JSON object, found a JSON {type(d).__name__}")
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown or "name" not in d:
             raise InputError(f"checkpoint config has unknown or missing keys: {sorted(unknown) or ['name']}")
+
+        def integer(key: str, v, lo: int, hi: int) -> int:
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise InputError(f"checkpoint config: {key} must be an integer in [{lo}, {hi}], "
+                                 f"found {str(v)[:40]!r}")
+            return v
+
+        def integers(key: str, v, n: int, lo: int, hi: int) -> tuple[int, ...]:
+            if not isinstance(v, (list, tuple)) or len(v) != n:
+                raise InputError(f"checkpoint config: {key} must be a list of {n} integers, found {str(v)[:40]!r}")
+            return tuple(integer(key, x, lo, hi) for x in v)
+
+        if not isinstance(d["name"], str):
+            raise InputError("checkpoint config: name must be a string")
         d = dict(d)
-        for key in ("channels", "image_size"):
+        if "channels" in d:
+            d["channels"] = integers("channels", d["channels"], 3, 1, 4096)
+        if "image_size" in d:
+            d["image_size"] = integers("image_size", d["image_size"], 2, 16, 16384)
+        for key, hi in (("dim", 4096), ("blocks", 64), ("windows", 64), ("ffn_expansion", 16), ("stride", 8)):
             if key in d:
-                d[key] = tuple(int(v) for v in d[key])
+                integer(key, d[key], 1, hi)
         cfg = cls(**d)
-        if cfg.stride not in (4, 8) or cfg.dim % 4 or cfg.blocks < 1 or cfg.windows < 1:
-            raise InputError(f"checkpoint config is not a valid model: {d}")
+        if cfg.stride not in (4, 8) or cfg.dim % 4:
+            raise InputError(f"checkpoint config is not a valid model (stride must be 4 or 8, dim a "
+                             f"multiple of 4): {str(d)[:200]}")
         return cfg
 
 

@@ -20,26 +20,29 @@ from s3tracker.tracking.classical import DISTracker, LKTracker, ZeroTracker
 
 
 class LazyFactory:
-    """A tracker factory imported on first use: `module.attr(**options)`."""
+    """A tracker factory imported on first use: `module.attr(**defaults, **options)`."""
 
-    def __init__(self, module: str, attr: str):
-        self.module, self.attr = module, attr
+    def __init__(self, module: str, attr: str, **defaults):
+        self.module, self.attr, self.defaults = module, attr, defaults
 
     def resolve(self) -> Callable[..., Tracker]:
         return getattr(importlib.import_module(self.module), self.attr)
 
     def __call__(self, **options) -> Tracker:
-        return self.resolve()(**options)
+        return self.resolve()(**{**self.defaults, **options})
 
     def __repr__(self) -> str:
-        return f"LazyFactory({self.module!r}, {self.attr!r})"
+        return f"LazyFactory({self.module!r}, {self.attr!r}, **{self.defaults!r})"
 
 
 TRACKERS: dict[str, Callable[..., Tracker]] = {
     "zero": ZeroTracker,
     "lk": LKTracker,
     "dis": DISTracker,
+    # the model: full (refinement, visibility, rollback), and the paper's ablations
     "s3": LazyFactory("s3tracker.tracking.s3", "S3Tracker"),
+    "s3-novis": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False),
+    "s3-coarse": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False, refine=False),
 }
 
 
@@ -57,12 +60,14 @@ def make_tracker(name: str, **options) -> Tracker:
     factory = TRACKERS[name]
     target = factory.resolve() if isinstance(factory, LazyFactory) else factory
     try:
-        inspect.signature(target).bind(**options)
+        inspect.signature(target).bind(**{**getattr(factory, "defaults", {}), **options})
     except TypeError as exc:
         raise InputError(f"tracker '{name}' does not take these options {sorted(options)}: {exc}") from None
     except ValueError:       # no signature to inspect (a builtin): let the call decide
         pass
-    return target(**options)
+    tracker = factory(**options)
+    tracker.name = name
+    return tracker
 
 
 __all__ = ["TRACKERS", "LazyFactory", "make_tracker", "tracker_names", "Tracker", "OnlineSession",

@@ -17,6 +17,7 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Iterable
 
 import numpy as np
@@ -25,11 +26,28 @@ from tqdm import tqdm
 
 @dataclass
 class TrackResult:
-    """tracks (T, N, 2) float32 pixels; visible (T, N) bool; latency_ms (T,) float64."""
+    """tracks (T, N, 2) float32 pixels; visible (T, N) bool; latency_ms (T,) float64.
+    Unpacks as `tracks, visible = result`."""
 
     tracks: np.ndarray
     visible: np.ndarray
     latency_ms: np.ndarray
+
+    def __iter__(self):
+        return iter((self.tracks, self.visible))
+
+
+def iter_frames(video) -> tuple[Iterable[np.ndarray], int | None]:
+    """A video given as a path (file, frame folder, STIR sequence), a `Video`, an array
+    (T, H, W, 3) uint8 or any iterable of frames -> (frames, length or None)."""
+    if isinstance(video, (str, Path)):
+        from s3tracker.data.video import open_video
+
+        video = open_video(video)
+    try:
+        return video, len(video)
+    except TypeError:
+        return video, None
 
 
 class OnlineSession(ABC):
@@ -82,9 +100,11 @@ class Tracker(ABC):
     def online(self, queries: np.ndarray) -> OnlineSession:
         """Start tracking queries (N, 3) (t, x, y) on a stream of frames."""
 
-    def track(self, frames: Iterable[np.ndarray], queries: np.ndarray, progress: bool = False,
-              total: int | None = None) -> TrackResult:
-        """Track queries (N, 3) through all frames; the latency of each step is recorded."""
+    def track(self, video, queries: np.ndarray, progress: bool = False) -> TrackResult:
+        """Track queries (N, 3) (t, x, y) through a whole video (see `iter_frames` for what
+        it may be); the latency of each step is recorded. On a GPU a step's time includes
+        the device synchronisation needed to return its result."""
+        frames, total = iter_frames(video)
         session = self.online(queries)
         tracks, visible, latency = [], [], []
         for frame in tqdm(frames, total=total, disable=not progress, desc=f"track[{self.name}]",

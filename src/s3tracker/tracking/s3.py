@@ -1,11 +1,30 @@
-"""Tracker `s3`: the S3-Tracker network behind the tracker interface.
+"""Tracker `s3`: the S3-Tracker network behind the tracker interface, streaming.
 
-Streaming: every frame is resized to the model's working size and encoded once; each new
-frame forms a pair with the previous one, and every point moves by the soft-argmax of its
-transition row (its feature, bilinearly sampled at its position in the previous frame,
-against every location of the new frame), restricted to a window around the row's argmax.
-Positions are read back at the video's full resolution. Points outside the frame are
-reported as hidden; otherwise every point is visible.
+Every frame is resized to the model's working size and encoded once (CNN + positions).
+Each new frame forms a pair with the previous one, and each point moves by the
+random-walk flow at its position (`S3Tracker.flow_at`). Then, per point:
+
+1. Refinement (`refine`): the coarse match is refined at full resolution by a
+   photometric (Lucas-Kanade) fit of the image patch around the point, started from the
+   coarse match; no learned parameters, no labels. A refinement that moves the point by
+   more than `max_refine` nodes from the coarse match is rejected.
+2. Visibility (`visibility`), two signals, both required:
+   a. cycle check: the new position is tracked back to the previous frame (reverse walk,
+      then refinement); the point is hidden when the return misses its start by more than
+      `cycle_threshold` pixels *at the working resolution* (default 0.5 px, i.e. 2 px at
+      1280 wide for the small model's 320-wide working size);
+   b. the visibility classifier (when its checkpoint is available): the point's
+      reference patch (its appearance at its last visible frame) against the patch at its
+      new position; hidden when the probability is below `classifier_threshold`.
+3. Rollback: a point judged hidden keeps an anchor, its last visible frame (encoding,
+   grey image) and position there. While hidden, it is matched from the anchor directly
+   (anchor -> current frame, with the same cycle check and classifier), not chained
+   through the occluder; when it is judged visible again, chaining resumes from the
+   re-found position. While hidden, the reported position is this anchor match: the
+   model's best guess of where the tissue point lies under the occluder.
+
+At most `max_anchors` anchor frames are kept (memory stays constant in the video's
+length); when more are needed, the points of the oldest anchor go back to chaining.
 """
 
 from __future__ import annotations
@@ -22,32 +41,56 @@ from s3tracker.model.checkpoint import load_model
 from s3tracker.model.matching import affinity_logits, windowed_soft_argmax
 from s3tracker.model.network import S3Net
 from s3tracker.tracking.base import OnlineSession, Tracker, inside
+from s3tracker.tracking.classical import to_gray
 
 DEFAULT_CHECKPOINT = "s3_small.safetensors"
+DEFAULT_VISIBILITY = "visibility.safetensors"
+
+
+def _packaged(name: str) -> Path:
+    return Path(str(resources.files("s3tracker") / "weights" / name))
 
 
 def default_checkpoint() -> Path:
-    """The checkpoint shipped in the package (trained by the README's recipe)."""
-    path = Path(str(resources.files("s3tracker") / "weights" / DEFAULT_CHECKPOINT))
+    """The tracker checkpoint shipped in the package (trained by the README's recipe)."""
+    path = _packaged(DEFAULT_CHECKPOINT)
     if not path.is_file():
         raise InputError(f"the default checkpoint is missing from the installation: {path}")
     return path
 
 
 class S3Tracker(Tracker):
+    """The model tracker. `S3Tracker.load()` takes the packaged checkpoints."""
+
     name = "s3"
 
-    def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu", radius: int = 2,
-                 model: S3Net | None = None):
+    def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
+                 visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
+                 radius: int = 2, cycle_threshold: float = 0.5, classifier_threshold: float = 0.5,
+                 max_refine: float = 0.75, max_anchors: int = 4, model: S3Net | None = None):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
         self.device = torch.device(device)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
-        self.radius = radius
+        self.visibility, self.refine = visibility, refine
+        self.radius, self.cycle_threshold = radius, cycle_threshold
+        self.classifier_threshold, self.max_refine, self.max_anchors = classifier_threshold, max_refine, max_anchors
+        self.classifier = None
+        if visibility:
+            path = visibility_checkpoint or _packaged(DEFAULT_VISIBILITY)
+            if visibility_checkpoint is not None or Path(path).is_file():
+                from s3tracker.model.visibility import load_visibility
+
+                self.classifier = load_visibility(path, self.device)
 
     @classmethod
-    def load(cls, checkpoint: str | Path | None = None, device: str = "cpu") -> "S3Tracker":
-        return cls(checkpoint, device)
+    def load(cls, checkpoint: str | Path | None = None, visibility_checkpoint: str | Path | None = None,
+             device: str = "cpu", **options) -> "S3Tracker":
+        """The packaged checkpoints by default, or the given paths."""
+        return cls(checkpoint, device, visibility_checkpoint, **options)
+
+    def online(self, queries: np.ndarray) -> "S3Session":
+        return S3Session(self, queries)
 
     def flow_at(self, g0: torch.Tensor, g1: torch.Tensor, xy: np.ndarray, width: int, height: int) -> np.ndarray:
         """Displacement (n, 2) float32 pixels of points xy (n, 2) (pixels of a width x height
@@ -66,38 +109,130 @@ class S3Tracker(Tracker):
         rows = g0.flatten(2)[0, :, torch.from_numpy(nodes).to(g0.device)].T                 # (4n, d)
         target = windowed_soft_argmax(affinity_logits(rows[None], g1), h, w, self.radius)[0]
         node_xy = torch.from_numpy(np.stack([nodes % w, nodes // w], 1)).to(target)
-        flow = (target - node_xy).cpu().numpy().reshape(4, -1, 2)                           # grid units
+        flow = (target - node_xy).float().cpu().numpy().reshape(4, -1, 2)                   # grid units
         disp = (flow * weights[:, :, None]).sum(0)
         return (disp * np.array([width / w, height / h])).astype(np.float32)
-
-    def online(self, queries: np.ndarray) -> "S3Session":
-        return S3Session(self, queries)
 
 
 class S3Session(OnlineSession):
     def __init__(self, tracker: S3Tracker, queries: np.ndarray):
         super().__init__(queries)
-        self.tracker = tracker
-        self.prev: torch.Tensor | None = None        # (1, d, h, w) encoding of the previous frame
+        self.tk = tracker
+        n = len(self.queries)
+        self.prev: torch.Tensor | None = None          # (1, d, h, w) encoding of the previous frame
+        self.prev_gray: np.ndarray | None = None       # (H, W) uint8, for refinement
+        self.anchor_t = np.full(n, -1, dtype=np.int64)  # (N,) anchor frame of hidden points, -1 = chaining
+        self.anchor_xy = np.zeros((n, 2), np.float32)   # (N, 2) position at the anchor frame
+        self.anchors: dict[int, tuple[torch.Tensor, np.ndarray]] = {}   # frame -> (encoding, grey)
+        self.ref: torch.Tensor | None = None            # (N, 3, P, P) reference patches
+        self.image: torch.Tensor | None = None          # (1, 3, H, W) current frame in [0, 1]
 
+    # ---- per-frame pieces ------------------------------------------------------------
     @torch.inference_mode()
     def _encode(self, frame: np.ndarray) -> torch.Tensor:
         self.height, self.width = frame.shape[:2]
-        h, w = self.tracker.model.config.image_size
+        h, w = self.tk.model.config.image_size
         small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
-        x = torch.from_numpy(small).to(self.tracker.device).permute(2, 0, 1)[None].float() / 255.0
-        return self.tracker.model.encode(x)
+        x = torch.from_numpy(small).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
+        if self.tk.classifier is not None:
+            self.image = torch.from_numpy(frame).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
+        return self.tk.model.encode(x)
 
+    def _work_scale(self) -> float:
+        """Working-resolution pixels per full-resolution pixel."""
+        return self.tk.model.config.image_size[1] / self.width
+
+    def _refine(self, gray0: np.ndarray, gray1: np.ndarray, xy0: np.ndarray, coarse: np.ndarray) -> np.ndarray:
+        """Photometric refinement of coarse matches (n, 2) of points xy0 (n, 2) from gray0 to gray1."""
+        if not self.tk.refine or len(xy0) == 0:
+            return coarse
+        p0 = np.ascontiguousarray(xy0, np.float32).reshape(-1, 1, 2)
+        p1 = np.ascontiguousarray(coarse, np.float32).reshape(-1, 1, 2).copy()
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(
+            gray0, gray1, p0, p1, winSize=(21, 21), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+        p1 = p1.reshape(-1, 2)
+        limit = self.tk.max_refine * self.tk.model.config.stride / self._work_scale()
+        ok = (status.reshape(-1) == 1) & (np.linalg.norm(p1 - coarse, axis=1) <= limit) & np.isfinite(p1).all(1)
+        return np.where(ok[:, None], p1, coarse).astype(np.float32)
+
+    def _judge(self, g0: torch.Tensor, g1: torch.Tensor, gray0: np.ndarray, gray1: np.ndarray,
+               start: np.ndarray, new: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """(n,) bool: visible at `new` (inside the frame; the reverse track, coarse walk and
+        refinement, returns to `start`; the classifier agrees)."""
+        ok = inside(new, self.width, self.height)
+        if not self.tk.visibility:
+            return ok
+        back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
+        err = np.linalg.norm(back - start, axis=1) * self._work_scale()
+        ok &= err <= self.tk.cycle_threshold
+        if self.tk.classifier is not None and len(idx):
+            ok &= self._classify(idx, new) >= self.tk.classifier_threshold
+        return ok
+
+    @torch.inference_mode()
+    def _patches(self, xy: np.ndarray) -> torch.Tensor:
+        from s3tracker.model.visibility import extract_patches
+
+        c = self.tk.classifier
+        return extract_patches(self.image, torch.from_numpy(np.asarray(xy, np.float32)).to(self.image.device),
+                               c.patch_size, scale=c.patch_scale(self.width))
+
+    @torch.inference_mode()
+    def _classify(self, idx: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        cur = self._patches(xy)
+        return torch.sigmoid(self.tk.classifier(self.ref[torch.from_numpy(idx)], cur)).float().cpu().numpy()
+
+    # ---- OnlineSession hooks ---------------------------------------------------------
     def _observe(self, frame: np.ndarray) -> None:
         self.prev = self._encode(frame)
+        self.prev_gray = to_gray(frame)
+
+    def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
+        self.anchor_t[joining] = -1
+        if self.tk.classifier is not None:
+            patches = self._patches(self.xy[joining])
+            if self.ref is None:
+                self.ref = torch.zeros((len(self.queries),) + tuple(patches.shape[1:]), device=patches.device)
+            self.ref[torch.from_numpy(np.flatnonzero(joining))] = patches
 
     @torch.inference_mode()
     def _advance(self, frame: np.ndarray) -> None:
-        cur = self._encode(frame)
-        g_prev, g_cur = self.tracker.model.pair(self.prev, cur)
-        self.prev = cur
-        idx = np.flatnonzero(self.started)
-        if len(idx) == 0:
-            return
-        self.xy[idx] += self.tracker.flow_at(g_prev, g_cur, self.xy[idx], self.width, self.height)
-        self.visible[idx] = inside(self.xy[idx], self.width, self.height)
+        cur, gray = self._encode(frame), to_gray(frame)
+        g_prev, g_cur = self.tk.model.pair(self.prev, cur)
+        chain = np.flatnonzero(self.started & (self.anchor_t < 0))
+        hidden = self.started & (self.anchor_t >= 0)
+        if len(chain):
+            old = self.xy[chain].copy()
+            new = self._refine(self.prev_gray, gray, old, old + self.tk.flow_at(g_prev, g_cur, old, self.width, self.height))
+            ok = self._judge(g_prev, g_cur, self.prev_gray, gray, old, new, chain)
+            self.xy[chain], self.visible[chain] = new, ok
+            lost = chain[~ok]
+            if self.tk.visibility and len(lost):
+                self.anchors[self.t - 1] = (self.prev, self.prev_gray)
+                self.anchor_t[lost], self.anchor_xy[lost] = self.t - 1, old[~ok]
+        for a in sorted({int(v) for v in self.anchor_t[hidden]}):
+            idx = np.flatnonzero(hidden & (self.anchor_t == a))
+            enc, a_gray = self.anchors[a]
+            g_a, g_c = self.tk.model.pair(enc, cur)
+            start = self.anchor_xy[idx]
+            new = self._refine(a_gray, gray, start, start + self.tk.flow_at(g_a, g_c, start, self.width, self.height))
+            ok = self._judge(g_a, g_c, a_gray, gray, start, new, idx)
+            self.xy[idx], self.visible[idx] = new, ok
+            self.anchor_t[idx[ok]] = -1
+        self._prune_anchors()
+        if self.tk.classifier is not None:
+            seen = np.flatnonzero(self.started & self.visible)
+            if len(seen):
+                self.ref[torch.from_numpy(seen)] = self._patches(self.xy[seen])
+        self.prev, self.prev_gray = cur, gray
+
+    def _prune_anchors(self) -> None:
+        used = set(int(v) for v in self.anchor_t[self.anchor_t >= 0])
+        for a in list(self.anchors):
+            if a not in used:
+                del self.anchors[a]
+        while len(self.anchors) > self.tk.max_anchors:
+            oldest = min(self.anchors)
+            self.anchor_t[self.anchor_t == oldest] = -1       # back to chaining, still hidden
+            del self.anchors[oldest]

@@ -26,10 +26,10 @@ class Validator:
     @torch.no_grad()
     def __call__(self, net: S3Net) -> dict[str, float]:
         net.eval()
-        tracker = S3Tracker(model=net, device=str(next(net.parameters()).device))
+        tracker = S3Tracker(model=net, device=str(next(net.parameters()).device), visibility=False, refine=False)
         per_clip, dists = [], []
         for clip in self.clips:
-            res = tracker.track(iter(clip.frames), clip.queries)
+            res = tracker.track(clip.frames, clip.queries)
             h, w = clip.frames.shape[1:3]
             per_clip.append(tapvid_metrics(clip.queries, clip.tracks, clip.visible, res.tracks, res.visible, w, h))
             end_vis = clip.visible[-1]

@@ -1,0 +1,156 @@
+"""Visibility classifier: is a tracked point still visible in the current frame?
+
+Per point it compares a reference patch (the point's appearance at its last visible frame)
+with the current patch around its tracked position; both are (3, P, P) floats in [0, 1]
+sampled by `extract_patches` from frames at the config's working size `image_size` (or
+from a larger frame with `scale` = that frame's width / image_size width, so a patch
+always spans the same part of the scene). The point sits at pixel (P // 2, P // 2) of a
+patch. Output: one logit per point, > 0 = visible.
+
+Network: the pair is stacked with its absolute difference (9 channels) and passed through
+a stride-1 stem and three strided residual stages (batch norm) down to a (C, P/8, P/8)
+map, which is flattened (keeping where in the patch things are: the centre is what
+counts) into a two-layer head. About 10 MFLOP-MACs per point.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from s3tracker.errors import InputError
+from s3tracker.model.checkpoint import load_state_checked, read_checkpoint
+
+KIND = "visibility"
+
+
+@dataclass(frozen=True)
+class VisibilityConfig:
+    """patch_size: P, px (a multiple of 8); channels: stem width, then the widths of the
+    three stride-2 stages; hidden: head width; image_size: (H, W) of the frames patches are
+    sampled from at scale 1 (the tracker's working size)."""
+
+    name: str = "visibility"
+    patch_size: int = 32
+    channels: tuple[int, int, int, int] = (16, 32, 64, 96)
+    hidden: int = 128
+    image_size: tuple[int, int] = (256, 320)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "VisibilityConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown or "name" not in d:
+            raise InputError(f"visibility checkpoint config has unknown or missing keys: {sorted(unknown) or ['name']}")
+        d = dict(d)
+        for key in ("channels", "image_size"):
+            if key in d:
+                d[key] = tuple(int(v) for v in d[key])
+        try:
+            cfg = cls(**d)
+        except TypeError as exc:
+            raise InputError(f"visibility checkpoint config is unreadable: {exc}") from None
+        if cfg.patch_size < 8 or cfg.patch_size % 8 or len(cfg.channels) != 4 or min(cfg.channels) < 1 \
+                or cfg.hidden < 1 or len(cfg.image_size) != 2 or min(cfg.image_size) < 8:
+            raise InputError(f"visibility checkpoint config is not a valid model: {d}")
+        return cfg
+
+
+def _pixel_grid_sample(frames: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+    """frames (B, C, H, W); pix (B, ..., 2) x/y pixel coordinates (pixel centres at integers)
+    -> (B, C, ...) bilinear samples, zeros outside the frame."""
+    h, w = frames.shape[-2:]
+    b = pix.shape[0]
+    flat = pix.reshape(b, 1, -1, 2)
+    norm = torch.stack([(2 * flat[..., 0] + 1) / w - 1, (2 * flat[..., 1] + 1) / h - 1], dim=-1)
+    out = F.grid_sample(frames, norm.to(frames.dtype), mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out.reshape(b, frames.shape[1], *pix.shape[1:-1])
+
+
+def patch_offsets(size: int, scale: float = 1.0, device: torch.device | str | None = None) -> torch.Tensor:
+    """(P, P, 2) x/y offsets, px, of a patch's samples from its point: (i - P // 2) * scale."""
+    r = (torch.arange(size, dtype=torch.float32, device=device) - size // 2) * scale
+    yy, xx = torch.meshgrid(r, r, indexing="ij")
+    return torch.stack([xx, yy], dim=-1)
+
+
+def extract_patches(frame: torch.Tensor, xy: torch.Tensor, size: int, scale: float = 1.0) -> torch.Tensor:
+    """Patches around points of one frame.
+
+    frame: (1, 3, H, W) or (3, H, W) float in [0, 1]; xy: (N, 2) x/y pixels (pixel centres at
+    integers); size: P; scale: frame pixels between patch samples.
+    -> (N, 3, P, P), bilinear, zeros (black) outside the frame; xy is at pixel (P//2, P//2).
+    """
+    if frame.dim() == 3:
+        frame = frame[None]
+    if frame.dim() != 4 or frame.shape[0] != 1:
+        raise ValueError(f"expected a frame (1, 3, H, W) or (3, H, W), got {tuple(frame.shape)}")
+    xy = torch.as_tensor(xy, dtype=torch.float32, device=frame.device).reshape(-1, 2)
+    n = xy.shape[0]
+    pix = xy[:, None, None, :] + patch_offsets(size, scale, frame.device)         # (N, P, P, 2)
+    out = _pixel_grid_sample(frame.float(), pix.reshape(1, n * size, size, 2))     # (1, 3, N*P, P)
+    return out.reshape(3, n, size, size).permute(1, 0, 2, 3).contiguous()
+
+
+class _Block(nn.Module):
+    """Residual block: two 3x3 convs with batch norm, projection shortcut when needed."""
+
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(cout)
+        self.short = None
+        if stride != 1 or cin != cout:
+            self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        y = self.bn2(self.conv2(y))
+        return F.relu(y + (x if self.short is None else self.short(x)), inplace=True)
+
+
+class VisibilityNet(nn.Module):
+    """forward(ref (B, 3, P, P), cur (B, 3, P, P) in [0, 1]) -> (B,) visibility logits."""
+
+    def __init__(self, config: VisibilityConfig | None = None):
+        super().__init__()
+        self.config = config = config or VisibilityConfig()
+        self.patch_size = config.patch_size
+        c0, c1, c2, c3 = config.channels
+        self.stem = nn.Sequential(nn.Conv2d(9, c0, 3, 1, 1, bias=False), nn.BatchNorm2d(c0), nn.ReLU(inplace=True))
+        self.stages = nn.Sequential(_Block(c0, c1, 2), _Block(c1, c2, 2), _Block(c2, c3, 2))
+        side = config.patch_size // 8
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(c3 * side * side, config.hidden), nn.ReLU(inplace=True),
+                                  nn.Linear(config.hidden, 1))
+
+    def forward(self, ref: torch.Tensor, cur: torch.Tensor) -> torch.Tensor:
+        p = self.patch_size
+        if ref.shape != cur.shape or ref.dim() != 4 or ref.shape[1:] != (3, p, p):
+            raise ValueError(f"expected ref and cur of shape (B, 3, {p}, {p}), got {tuple(ref.shape)} and {tuple(cur.shape)}")
+        x = torch.cat([ref - 0.5, cur - 0.5, (cur - ref).abs()], dim=1)
+        return self.head(self.stages(self.stem(x))).squeeze(1)
+
+    @torch.no_grad()
+    def probability(self, ref: torch.Tensor, cur: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+        """(B,) probability of being visible, evaluated in chunks of `chunk` pairs."""
+        if len(ref) == 0:
+            return torch.zeros(0, device=ref.device)
+        return torch.cat([torch.sigmoid(self(r, c)) for r, c in zip(ref.split(chunk), cur.split(chunk))])
+
+
+def load_visibility(path: str | os.PathLike, device: str | torch.device = "cpu") -> VisibilityNet:
+    """Build the classifier a checkpoint describes and load its weights (eval mode).
+    `InputError` for a missing, corrupt or foreign checkpoint (e.g. an s3net one)."""
+    config, state, _, _ = read_checkpoint(path, kind=KIND, config_type=VisibilityConfig)
+    net = VisibilityNet(config)
+    load_state_checked(net, state, str(path))
+    return net.to(device).eval()

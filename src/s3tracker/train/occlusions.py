@@ -1,0 +1,398 @@
+"""Training pairs for the visibility classifier, labelled by construction (no human labels).
+
+A sample is (ref, cur, label): `ref` is a patch around a random point p of an unlabelled
+frame; `cur` shows the same tissue point in a "next frame": usually the same frame seen
+through a random small affine warp around p (exact correspondence), sometimes a frame 1-2
+steps away at the same pixel (real deformation and lighting change, approximate
+correspondence), always with a sub-pixel-to-2 px jitter so the classifier tolerates
+tracking error, and with photometric change. Then one of:
+
+- clean: label 1 (label-preserving nuisances only);
+- instrument: a metallic or dark shaft, with a rounded tip, optional jaws, cylinder shading,
+  a highlight stripe and a soft shadow on the tissue beside it;
+- smoke: dense opaque white-grey noise (whole patch or a soft-edged cloud);
+- glare: a saturated white blob;
+- border: the point leaving the frame (black beyond a straight edge or a circular field);
+- wrong: a hard negative, `cur` from a far location (or another frame): a lost track.
+
+Occluders are drawn in patch coordinates; the label is 0 exactly when the centre pixel
+(P//2, P//2) is covered (coverage > 0.5) or outside the frame, or for a wrong match, and
+1 otherwise. Geometry is biased so that about two thirds of the occluders cover the centre:
+the rest teach that a nearby occluder is not an occlusion. Label-preserving nuisances on
+every class: light smoke, small specular spots away from the centre, instrument shadows,
+brightness/contrast/colour/gamma change, sensor noise and blur.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from s3tracker.model.visibility import _pixel_grid_sample, patch_offsets
+from s3tracker.train.frames import FrameBank
+
+KINDS = ("clean", "instrument", "smoke", "glare", "border", "wrong")
+
+
+@dataclass(frozen=True)
+class OcclusionMix:
+    """Relative frequencies of the sample kinds (normalised) and the geometry of `cur`.
+
+    same_frame: share of pairs whose `cur` comes from the same frame (exact correspondence);
+    max_gap: largest frame gap otherwise; jitter: std of the position error, patch px
+    (clipped at 2.5 std); rotate: largest rotation, degrees; zoom: largest scale factor."""
+
+    clean: float = 0.34
+    instrument: float = 0.26
+    smoke: float = 0.09
+    glare: float = 0.05
+    border: float = 0.10
+    wrong: float = 0.16
+    same_frame: float = 0.7
+    max_gap: int = 2
+    jitter: float = 0.8
+    rotate: float = 20.0
+    zoom: float = 1.2
+
+    def probabilities(self) -> np.ndarray:
+        p = np.array([getattr(self, k) for k in KINDS], dtype=np.float64)
+        if (p < 0).any() or p.sum() <= 0:
+            raise ValueError("occlusion mix needs non-negative frequencies with a positive sum")
+        return p / p.sum()
+
+
+@dataclass
+class VisibilityBatch:
+    """ref, cur: (B, 3, P, P) float in [0, 1]; label: (B,) float 1 = visible; kind: (B,)
+    int64 index into KINDS; alpha: (B, P, P) occluder coverage of `cur` (1 outside the frame
+    or everywhere for a wrong match)."""
+
+    ref: torch.Tensor
+    cur: torch.Tensor
+    label: torch.Tensor
+    kind: torch.Tensor
+    alpha: torch.Tensor
+
+
+def _u(g: torch.Generator, n: int, lo: float, hi: float) -> torch.Tensor:
+    """(n, 1, 1) uniform in [lo, hi)."""
+    return lo + (hi - lo) * torch.rand(n, 1, 1, generator=g)
+
+
+def _coin(g: torch.Generator, n: int, p: float) -> torch.Tensor:
+    """(n, 1, 1) bool, True with probability p."""
+    return torch.rand(n, 1, 1, generator=g) < p
+
+
+def _smooth_noise(g: torch.Generator, n: int, size: int, cells: tuple[int, ...] = (3, 6, 12)) -> torch.Tensor:
+    """(n, size, size) smooth noise in about [0, 1]: octaves of upsampled uniform noise."""
+    out = torch.zeros(n, 1, size, size)
+    total = 0.0
+    for i, c in enumerate(cells):
+        w = 0.5 ** i
+        out += w * F.interpolate(torch.rand(n, 1, c, c, generator=g), size=(size, size), mode="bicubic",
+                                 align_corners=False)
+        total += w
+    return (out / total).clamp(0, 1)[:, 0]
+
+
+def _grid(size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(1, P, P) x and y patch coordinates relative to the centre pixel P // 2."""
+    r = torch.arange(size, dtype=torch.float32) - size // 2
+    yy, xx = torch.meshgrid(r, r, indexing="ij")
+    return xx[None], yy[None]
+
+
+def _capsule(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
+    """Anti-aliased coverage of a band |b| < r along a, ending at a = end in a round cap."""
+    body = (r - b.abs() + 0.5).clamp(0, 1) * (end - a + 0.5).clamp(0, 1)
+    cap = (r - torch.sqrt((a - end).clamp(min=0) ** 2 + b * b) + 0.5).clamp(0, 1)
+    return torch.maximum(body, cap)
+
+
+def instrument_layer(g: torch.Generator, n: int, size: int, cover: float = 0.65
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """n instrument occluders in patch coordinates -> alpha (n, P, P) in [0, 1], colour
+    (n, 3, P, P) in [0, 1], shadow (n, P, P) in [0, 1] (a multiplicative darkening of the
+    tissue beside the shaft, to apply before compositing). About `cover` of them have an
+    axis passing near the centre; the true coverage decides the label."""
+    x, y = _grid(size)
+    ang = _u(g, n, 0, 2 * math.pi)
+    dx, dy = torch.cos(ang), torch.sin(ang)
+    r = torch.exp(_u(g, n, math.log(1.5), math.log(1.1 * size)))         # shaft half-width, px
+    near = _coin(g, n, cover)
+    off_near = _u(g, n, -0.85, 0.85) * r
+    off_far = torch.sign(_u(g, n, -1, 1)) * (r + _u(g, n, 1.0, 0.5 * size))
+    off = torch.where(near, off_near, off_far)
+    a = x * dx + y * dy                        # along the shaft (towards its tip)
+    b = y * dx - x * dy - off                  # across, from its axis
+    has_tip = _coin(g, n, 0.5)
+    end = torch.where(has_tip, _u(g, n, -0.4 * size, 0.5 * size), torch.full((n, 1, 1), 1e4))
+    alpha = _capsule(a, b, r, end)
+    # jaws: two narrow wedges opening beyond the tip
+    jaws = has_tip & _coin(g, n, 0.6)
+    open_ = _u(g, n, 0.05, 0.5)
+    jl = 1.6 * r
+    for j in (1.0, -1.0):
+        cs, sn = torch.cos(j * open_), torch.sin(j * open_)
+        aj = (a - end) * cs + b * sn
+        bj = b * cs - (a - end) * sn - j * 0.3 * r
+        hw = 0.35 * r * (1 - 0.7 * (aj / jl).clamp(0, 1))
+        cov = (hw - bj.abs() + 0.5).clamp(0, 1) * (aj + 0.5).clamp(0, 1) * (jl - aj + 0.5).clamp(0, 1)
+        alpha = torch.where(jaws, torch.maximum(alpha, cov), alpha)
+    # shading: cylinder diffuse term, highlight stripe, a dark ring before the tip
+    nb = (b / r).clamp(-1, 1)
+    dark = _coin(g, n, 0.3)
+    base = torch.where(dark, _u(g, n, 0.06, 0.22), _u(g, n, 0.45, 0.85))
+    tint = 1 + 0.06 * (2 * torch.rand(n, 3, 1, 1, generator=g) - 1)
+    lum = base * (0.35 + 0.65 * torch.sqrt((1 - nb * nb).clamp(min=0)))
+    ring = torch.exp(-(((a - end + 0.6 * r) / (0.12 * r + 0.5)) ** 2)) * has_tip
+    lum = lum * (1 - 0.5 * ring * _coin(g, n, 0.5))
+    stripe = torch.exp(-(((nb - _u(g, n, -0.6, 0.6)) / _u(g, n, 0.08, 0.25)) ** 2)) * _u(g, n, 0.2, 0.9)
+    grain = 0.04 * (_smooth_noise(g, n, size, (4, 16)) - 0.5)
+    colour = (lum[:, None] * tint + (stripe + grain)[:, None]).clamp(0, 1)
+    # soft shadow: the same shape shifted and blurred (a wider, softer band)
+    sh_off = _u(g, n, 0.2, 1.0) * r + _u(g, n, 0.0, 4.0)
+    sh_dir = torch.sign(_u(g, n, -1, 1))
+    soft = _u(g, n, 1.0, 4.0)
+    bs = b - sh_dir * sh_off
+    shadow = torch.sigmoid((r - bs.abs()) / soft) * torch.sigmoid((end + 0.5 * r - a) / soft)
+    shadow = shadow * _u(g, n, 0.2, 0.6) * _coin(g, n, 0.7)
+    return alpha, colour, shadow
+
+
+def smoke_layer(g: torch.Generator, n: int, size: int, dense: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """Smoke -> alpha (n, P, P), colour (n, 3, P, P). Dense: opacity 0.75-1 over the whole
+    patch or a soft-edged cloud; light (label-preserving): opacity at most 0.4."""
+    x, y = _grid(size)
+    field = _smooth_noise(g, n, size)
+    if dense:
+        alpha = (_u(g, n, 0.78, 1.05) + 0.35 * (field - 0.5)).clamp(0, 1)
+        cloud = _coin(g, n, 0.5)
+        cx, cy = _u(g, n, -0.6, 0.6) * size, _u(g, n, -0.6, 0.6) * size
+        rad = _u(g, n, 0.2, 0.8) * size
+        edge = torch.sigmoid((rad - torch.sqrt((x - cx) ** 2 + (y - cy) ** 2) + 4 * (field - 0.5) * rad * 0.3)
+                             / _u(g, n, 0.8, 3.0))
+        alpha = torch.where(cloud, alpha * edge, alpha)
+    else:
+        alpha = (_u(g, n, 0.05, 0.3) + 0.2 * (field - 0.5)).clamp(0, 0.4)
+    grey = _u(g, n, 0.68, 0.97) * (1 + 0.12 * (field - 0.5))
+    tint = 1 + 0.04 * (2 * torch.rand(n, 3, 1, 1, generator=g) - 1)
+    return alpha, (grey[:, None] * tint).clamp(0, 1)
+
+
+def glare_layer(g: torch.Generator, n: int, size: int, at_centre: float = 0.65, small: bool = False
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Saturated specular blobs -> alpha (n, P, P), colour (n, 3, P, P). `small` draws the
+    label-preserving kind: spots of radius 0.7-2.5 px placed away from the centre."""
+    x, y = _grid(size)
+    if small:
+        rx = _u(g, n, 0.7, 2.5)
+        ry = rx * _u(g, n, 0.6, 1.4)
+        dist = rx.maximum(ry) + _u(g, n, 2.5, 0.5 * size)
+        phi = _u(g, n, 0, 2 * math.pi)
+        cx, cy = dist * torch.cos(phi), dist * torch.sin(phi)
+    else:
+        rx = _u(g, n, 2.5, 0.35 * size)
+        ry = rx * _u(g, n, 0.4, 1.0)
+        central = _coin(g, n, at_centre)
+        cx = torch.where(central, _u(g, n, -0.7, 0.7) * rx, _u(g, n, -0.5, 0.5) * size)
+        cy = torch.where(central, _u(g, n, -0.7, 0.7) * ry, _u(g, n, -0.5, 0.5) * size)
+    phi = _u(g, n, 0, math.pi)
+    u = (x - cx) * torch.cos(phi) + (y - cy) * torch.sin(phi)
+    v = (y - cy) * torch.cos(phi) - (x - cx) * torch.sin(phi)
+    d = torch.sqrt((u / rx) ** 2 + (v / ry) ** 2)
+    alpha = (1.6 * (1 - d) + 0.5).clamp(0, 1)                 # saturated core, thin soft rim
+    halo = 0.35 * torch.exp(-((d - 1).clamp(min=0) / 0.6) ** 2) * (d > 1)
+    alpha = torch.maximum(alpha, halo)
+    tint = torch.stack([torch.ones(n, 1, 1), _u(g, n, 0.93, 1.0), _u(g, n, 0.88, 1.0)], dim=1)
+    return alpha, tint.expand(n, 3, size, size)
+
+
+def border_mask(g: torch.Generator, n: int, size: int, outside: float = 0.65) -> torch.Tensor:
+    """(n, P, P) 1 where the patch lies outside the frame: beyond one or two axis-aligned
+    edges, or outside a circular field of view. About `outside` put the centre outside."""
+    x, y = _grid(size)
+    out_c = _coin(g, n, outside)
+    def edge() -> torch.Tensor:
+        d = torch.where(out_c, _u(g, n, 0.5, 0.5 * size), -_u(g, n, 0.5, 0.5 * size))   # centre's depth past it
+        side = torch.randint(0, 4, (n, 1, 1), generator=g)
+        coord = torch.where(side % 2 == 0, x, y) * torch.where(side < 2, 1.0, -1.0)        # coord grows outwards
+        return (coord + d >= 0).float()
+    mask = edge()
+    mask = torch.where(_coin(g, n, 0.25), torch.maximum(mask, edge()), mask)      # a corner
+    # circular field: radius R, centre outside by d
+    circ = _coin(g, n, 0.3)
+    R = _u(g, n, 1.0, 5.0) * size
+    d = torch.where(out_c, _u(g, n, 0.5, 0.5 * size), -_u(g, n, 0.5, 0.5 * size))
+    phi = _u(g, n, 0, 2 * math.pi)
+    ox, oy = -(R + d) * torch.cos(phi), -(R + d) * torch.sin(phi)     # field centre, patch coords
+    cmask = (torch.sqrt((x - ox) ** 2 + (y - oy) ** 2) > R).float()
+    return torch.where(circ, cmask, mask)
+
+
+def _gaussian_blur(img: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """Per-image Gaussian blur: img (n, 3, P, P), sigma (n,) px (0 = none)."""
+    n, c, h, w = img.shape
+    r = torch.arange(-2, 3, dtype=torch.float32)
+    k = torch.exp(-(r[None] ** 2) / (2 * sigma.clamp(min=1e-3)[:, None] ** 2))
+    k = k / k.sum(1, keepdim=True)
+    k = torch.where(sigma[:, None] > 0, k, (r == 0).float()[None])
+    kx = k.repeat_interleave(c, 0)[:, None, None, :]                 # (n*c, 1, 1, 5)
+    x = img.reshape(1, n * c, h, w)
+    x = F.conv2d(F.pad(x, (2, 2, 0, 0), mode="replicate"), kx, groups=n * c)
+    x = F.conv2d(F.pad(x, (0, 0, 2, 2), mode="replicate"), kx.transpose(2, 3), groups=n * c)
+    return x.reshape(n, c, h, w)
+
+
+def photometric(g: torch.Generator, img: torch.Tensor, strength: float = 1.0) -> torch.Tensor:
+    """Label-preserving appearance change of (n, 3, P, P) in [0, 1]: gain, contrast, colour,
+    gamma, bias, blur (30%) and sensor noise; `strength` scales the ranges."""
+    n = img.shape[0]
+    s = strength
+    gain = torch.exp(_u(g, n, -0.3 * s, 0.3 * s))[:, None]
+    colour = 1 + 0.06 * s * (2 * torch.rand(n, 3, 1, 1, generator=g) - 1)
+    gamma = torch.exp(_u(g, n, -0.2 * s, 0.2 * s))[:, None]
+    bias = _u(g, n, -0.05 * s, 0.05 * s)[:, None]
+    mean = img.mean(dim=(1, 2, 3), keepdim=True)
+    contrast = torch.exp(_u(g, n, -0.2 * s, 0.2 * s))[:, None]
+    x = ((img - mean) * contrast + mean).clamp(0, 1) ** gamma * gain * colour + bias
+    sigma = torch.where(torch.rand(n, generator=g) < 0.3, 0.4 + 0.8 * s * torch.rand(n, generator=g), torch.zeros(n))
+    x = _gaussian_blur(x, sigma)
+    noise = 0.03 * s * torch.rand(n, 1, 1, 1, generator=g)
+    return (x + noise * torch.randn(x.shape, generator=g)).clamp(0, 1)
+
+
+def _composite(img: torch.Tensor, alpha: torch.Tensor, colour: torch.Tensor) -> torch.Tensor:
+    return img * (1 - alpha[:, None]) + colour * alpha[:, None]
+
+
+def _affine(g: torch.Generator, n: int, rotate_deg: float, zoom: float) -> torch.Tensor:
+    """(n, 2, 2) random rotation x anisotropic scale."""
+    th = math.radians(rotate_deg) * (2 * torch.rand(n, generator=g) - 1)
+    s = torch.exp(math.log(zoom) * (2 * torch.rand(n, generator=g) - 1))
+    an = 1 + 0.08 * (2 * torch.rand(n, generator=g) - 1)
+    c, si = torch.cos(th), torch.sin(th)
+    rot = torch.stack([torch.stack([c, -si], -1), torch.stack([si, c], -1)], -2)
+    return rot * torch.stack([s * an, s / an], -1)[:, None, :]
+
+
+def _windows(frames: list[np.ndarray], centres: torch.Tensor, half: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Crop (2*half, 2*half) windows around centres (B, 2) px from (H, W, 3) uint8 frames,
+    zero-padded outside the frame -> (B, 3, 2h, 2h) float in [0, 1] and the windows' top-left
+    corners (B, 2) px, so sampling a window equals sampling its frame with zero padding."""
+    size = 2 * half
+    out = np.zeros((len(frames), size, size, 3), np.uint8)
+    corner = torch.floor(centres).long() - half + 1
+    for i, (f, (x0, y0)) in enumerate(zip(frames, corner.tolist())):
+        h, w = f.shape[:2]
+        xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + size, w), min(y0 + size, h)
+        if xb > xa and yb > ya:
+            out[i, ya - y0:yb - y0, xa - x0:xb - x0] = f[ya:yb, xa:xb]
+    return torch.from_numpy(out).permute(0, 3, 1, 2).float() / 255.0, corner.float()
+
+
+def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.random.Generator,
+                          mix: OcclusionMix = OcclusionMix(), scale: float = 1.0) -> VisibilityBatch:
+    """One labelled batch drawn from `bank` (frames at the classifier's working size) and
+    `rng` only. `scale`: frame px between patch samples (as in `extract_patches`)."""
+    g = torch.Generator().manual_seed(int(rng.integers(2**62)))
+    kind = torch.from_numpy(rng.choice(len(KINDS), size=batch, p=mix.probabilities()))
+    wrong = kind == KINDS.index("wrong")
+    lengths = np.array([len(c) for c in bank.clips], dtype=np.float64)
+    clip_ids = rng.choice(len(bank.clips), size=batch, p=lengths / lengths.sum())
+    h, w = bank.clips[0].shape[1:3]
+    ref_frames, cur_frames, pts = [], [], []
+    for i, is_wrong in zip(clip_ids, wrong.tolist()):
+        clip = bank.clips[i]
+        t = int(rng.integers(len(clip)))
+        t2 = t
+        if rng.random() > mix.same_frame:
+            t2 = int(np.clip(t + rng.choice([-1, 1]) * rng.integers(1, mix.max_gap + 1), 0, len(clip) - 1))
+        for _ in range(8):   # avoid points on black (outside a circular field, masks)
+            p = rng.uniform([1, 1], [w - 2, h - 2])
+            if clip[t, int(p[1]), int(p[0])].max() > 12:
+                break
+        ref_frames.append(clip[t])
+        if is_wrong and rng.random() < 0.3:   # hard negative from another clip's frame
+            other = bank.clips[rng.integers(len(bank.clips))]
+            cur_frames.append(other[rng.integers(len(other))])
+        else:
+            cur_frames.append(clip[t2])
+        pts.append(p)
+    p = torch.tensor(np.stack(pts), dtype=torch.float32)
+    offs = patch_offsets(patch, scale)                                          # (P, P, 2)
+
+    # current patch: same point, small affine warp + tracking jitter (or a far location)
+    A = _affine(g, batch, mix.rotate, mix.zoom)
+    jitter = (mix.jitter * torch.randn(batch, 2, generator=g)).clamp(-2.5 * mix.jitter, 2.5 * mix.jitter) * scale
+    centre = p + jitter
+    if wrong.any():
+        nw = int(wrong.sum())
+        far = torch.tensor(rng.uniform([0, 0], [w - 1, h - 1], size=(nw, 2)), dtype=torch.float32)
+        d = far - p[wrong]
+        mind = max(0.35 * patch * scale, 6.0 * scale)
+        short = d.norm(dim=1) < mind
+        d[short] = d[short] / d[short].norm(dim=1, keepdim=True).clamp(min=1e-3) * mind
+        centre[wrong] = (p[wrong] + d).clamp(torch.tensor([0.0, 0.0]), torch.tensor([w - 1.0, h - 1.0]))
+    half = int(math.ceil(0.5 * patch * scale * mix.zoom * 1.1 * math.sqrt(2))) + 3
+    win, corner = _windows(ref_frames, p, half)
+    ref = _pixel_grid_sample(win, p[:, None, None] - corner[:, None, None] + offs)          # (B, 3, P, P)
+    win, corner = _windows(cur_frames, centre, half)
+    cur = _pixel_grid_sample(win, centre[:, None, None] - corner[:, None, None]
+                             + torch.einsum("bij,pqj->bpqi", A, offs))
+
+    alpha = torch.zeros(batch, patch, patch)
+    x, y = _grid(patch)
+    # label-preserving nuisances (any kind): shadows, light smoke, small spots, on ref too
+    sel = torch.rand(batch, generator=g) < 0.15
+    if sel.any():
+        n = int(sel.sum())
+        _, _, shadow = instrument_layer(g, n, patch, cover=0.0)
+        cur[sel] = cur[sel] * (1 - shadow[:, None])
+    sel = torch.rand(batch, generator=g) < 0.15
+    if sel.any():
+        a, col = smoke_layer(g, int(sel.sum()), patch, dense=False)
+        cur[sel] = _composite(cur[sel], a, col)
+    sel = torch.rand(batch, generator=g) < 0.2
+    if sel.any():
+        a, col = glare_layer(g, int(sel.sum()), patch, small=True)
+        cur[sel] = _composite(cur[sel], a, col)
+    sel = torch.rand(batch, generator=g) < 0.08
+    if sel.any():   # an instrument near (not over) the reference point
+        a, col, _ = instrument_layer(g, int(sel.sum()), patch, cover=0.0)
+        a = a * (a[:, patch // 2, patch // 2] < 0.05)[:, None, None]
+        ref[sel] = _composite(ref[sel], a, col)
+
+    for name in ("instrument", "smoke", "glare"):
+        sel = kind == KINDS.index(name)
+        if not sel.any():
+            continue
+        n = int(sel.sum())
+        if name == "instrument":
+            a, col, shadow = instrument_layer(g, n, patch)
+            cur[sel] = _composite(cur[sel] * (1 - shadow[:, None]), a, col)
+        elif name == "smoke":
+            a, col = smoke_layer(g, n, patch, dense=True)
+            cur[sel] = _composite(cur[sel], a, col)
+        else:
+            a, col = glare_layer(g, n, patch)
+            cur[sel] = _composite(cur[sel], a, col)
+        alpha[sel] = a
+
+    ref = photometric(g, ref, strength=0.5)
+    cur = photometric(g, cur, strength=1.0)
+
+    sel = kind == KINDS.index("border")
+    if sel.any():   # last: outside the frame is exactly black, as extract_patches gives
+        m = border_mask(g, int(sel.sum()), patch)
+        cur[sel] = cur[sel] * (1 - m[:, None])
+        alpha[sel] = m
+    alpha[wrong] = 1.0
+    c = patch // 2
+    label = (alpha[:, c, c] <= 0.5).float()
+    return VisibilityBatch(ref.contiguous(), cur.contiguous(), label, kind, alpha)

@@ -1,0 +1,331 @@
+"""`s3tracker train-visibility`: train the visibility classifier on unlabelled video.
+
+Labels come by construction (`s3tracker.train.occlusions`): synthetic occluders pasted
+onto patches of unlabelled frames. Validation uses held-out synthetic clips rendered with
+exact ground truth (seeds VAL_SEED.. VAL_SEED + 9 by default, never the evaluation seeds
+>= 1000): each ground-truth point at each frame t >= 1 is classified from its frame-0 patch
+and the patch at its true position, and scored against the exact visibility.
+
+Run directory RUN/: `checkpoint.safetensors` (weights, optimiser moments, step; atomic,
+every `checkpoint_every` steps, at the end and on Ctrl-C), `visibility.safetensors`
+(weights only, what the tracker loads), `log.jsonl`, `tb/` (TensorBoard) and
+`training_curves.png`. Each step's batch is drawn from (seed, step) only, so a resumed run
+repeats an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from s3tracker.errors import InputError, atomic_output
+from s3tracker.model.checkpoint import load_state_checked, read_checkpoint, save_checkpoint
+from s3tracker.model.visibility import KIND, VisibilityConfig, VisibilityNet, extract_patches
+from s3tracker.train.frames import FrameBank
+from s3tracker.train.occlusions import OcclusionMix, make_visibility_batch
+from s3tracker.train.trainer import _flatten_optimizer, _restore_optimizer
+
+VAL_SEED = 950          # validation clips: 950..999 (training data < 950, evaluation >= 1000)
+MAX_VAL_CLIPS = 1000 - VAL_SEED
+
+
+@dataclass
+class VisibilityOptions:
+    """size: (H, W) working size frames are resized to (patches at scale 1 of it)."""
+
+    data: list[str]
+    out: str
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup: int = 100
+    grad_clip: float = 5.0
+    patch_size: int = 32
+    size: tuple[int, int] = (256, 320)
+    crop_bottom: int = 0
+    seed: int = 0
+    checkpoint_every: int = 200
+    log_every: int = 20
+    val_every: int = 500
+    val_clips: int = 10
+    val_frames: int = 24
+    threads: int | None = None
+    resume: bool = False
+    progress: bool = True
+
+    def check(self) -> None:
+        """`InputError` for options that cannot make a run."""
+        if self.steps < 1:
+            raise InputError("--steps must be at least 1")
+        if self.batch_size < 2:
+            raise InputError("--batch-size must be at least 2 (batch norm)")
+        if self.patch_size < 8 or self.patch_size % 8:
+            raise InputError("--patch-size must be a positive multiple of 8")
+        if len(self.size) != 2 or min(self.size) < 2 * self.patch_size:
+            raise InputError(f"--size must be at least twice the patch size ({2 * self.patch_size} px) each way")
+        if not 0 <= self.val_clips <= MAX_VAL_CLIPS:
+            raise InputError(f"--val-clips must be between 0 and {MAX_VAL_CLIPS} (seeds {VAL_SEED}..999)")
+        if self.val_frames < 2:
+            raise InputError("--val-frames must be at least 2")
+        if self.lr <= 0 or self.checkpoint_every < 1 or self.log_every < 1 or self.val_every < 0:
+            raise InputError("--lr and --checkpoint-every must be positive, --val-every non-negative")
+        if self.crop_bottom < 0:
+            raise InputError("--crop-bottom must be non-negative")
+        if self.threads is not None and self.threads < 1:
+            raise InputError("--threads must be at least 1")
+
+
+def lr_at(step: int, opts: VisibilityOptions) -> float:
+    """Linear warm-up, then cosine decay to 2% of the peak."""
+    if step < opts.warmup:
+        return opts.lr * (step + 1) / opts.warmup
+    frac = (step - opts.warmup) / max(1, opts.steps - opts.warmup)
+    return opts.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+
+
+def binary_scores(logits: torch.Tensor, label: torch.Tensor) -> dict[str, float]:
+    """Accuracy at logit 0, balanced accuracy (mean of the two recalls) and the recalls of
+    visible (label 1) and occluded (label 0) samples; a recall is NaN when its class is absent."""
+    pred = logits > 0
+    vis = label > 0.5
+    rec_v = float((pred & vis).sum() / vis.sum()) if vis.any() else float("nan")
+    rec_o = float((~pred & ~vis).sum() / (~vis).sum()) if (~vis).any() else float("nan")
+    recalls = [r for r in (rec_v, rec_o) if not math.isnan(r)]
+    return {"accuracy": float((pred == vis).float().mean()), "balanced_accuracy": float(np.mean(recalls)),
+            "visible_recall": rec_v, "occluded_recall": rec_o}
+
+
+class VisibilityValidator:
+    """Held-out synthetic clips rendered at twice the working size and resized to it (as
+    the frame bank does); ground truth moved to the working size."""
+
+    def __init__(self, size: tuple[int, int], clips: int, frames: int = 24, points: int = 48,
+                 first_seed: int = VAL_SEED, progress: bool = False):
+        from s3tracker.data.synthetic import render_clip
+
+        h, w = size
+        self.clips = []
+        for i in tqdm(range(clips), desc="rendering validation clips", disable=not progress, leave=False):
+            clip = render_clip(first_seed + i, frames, 2 * w, 2 * h, points=points)
+            sx, sy = w / clip.frames.shape[2], h / clip.frames.shape[1]
+            small = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA) for f in clip.frames])
+            tracks = (clip.tracks + 0.5) * np.array([sx, sy], np.float32) - 0.5
+            self.clips.append((small, tracks.astype(np.float32), clip.visible.copy()))
+
+    @property
+    def num_pairs(self) -> int:
+        return sum(v[1:].size for _, _, v in self.clips)
+
+    @torch.no_grad()
+    def __call__(self, net: VisibilityNet) -> dict[str, float]:
+        was_training = net.training
+        net.eval()
+        device = next(net.parameters()).device
+        p = net.patch_size
+        logits, labels = [], []
+        for frames, tracks, visible in self.clips:
+            tensor = lambda t: torch.from_numpy(frames[t]).permute(2, 0, 1).float().to(device) / 255.0
+            ref = extract_patches(tensor(0), torch.from_numpy(tracks[0]), p)
+            for t in range(1, len(frames)):
+                cur = extract_patches(tensor(t), torch.from_numpy(tracks[t]), p)
+                logits.append(net(ref, cur).cpu())
+                labels.append(torch.from_numpy(visible[t]).float())
+        logits, labels = torch.cat(logits), torch.cat(labels)
+        scores = binary_scores(logits, labels)
+        net.train(was_training)
+        return {"val_accuracy": scores["accuracy"], "val_balanced_accuracy": scores["balanced_accuracy"],
+                "val_visible_recall": scores["visible_recall"], "val_occluded_recall": scores["occluded_recall"],
+                "val_loss": float(F.binary_cross_entropy_with_logits(logits, labels)),
+                "val_occluded_share": float(1 - labels.mean())}
+
+
+def plot_visibility_curves(log_path: Path, png_path: Path) -> Path | None:
+    """log.jsonl -> PNG of the loss, training accuracy and validation accuracies against steps."""
+    if not Path(log_path).is_file():
+        return None
+    recs = [json.loads(line) for line in open(log_path) if line.strip()]
+    if not recs:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def series(key):
+        pts = [(r["step"], r[key]) for r in recs if key in r]
+        return zip(*pts) if pts else ((), ())
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    axes[0].plot(*series("loss"), label="train")
+    axes[0].plot(*series("val_loss"), marker="o", label="validation")
+    axes[0].set_title("BCE loss")
+    axes[0].set_yscale("log")
+    axes[0].legend()
+    axes[1].plot(*series("accuracy"))
+    axes[1].set_title("accuracy on synthetic occluders (train)")
+    for key, label in (("val_accuracy", "accuracy"), ("val_balanced_accuracy", "balanced accuracy"),
+                       ("val_occluded_recall", "occluded recall")):
+        axes[2].plot(*series(key), marker="o", label=label)
+    axes[2].set_title("validation (held-out synthetic clips)")
+    axes[2].legend()
+    for ax in axes:
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    with atomic_output(png_path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    return Path(png_path)
+
+
+def train_visibility(opts: VisibilityOptions) -> Path:
+    """Train (or resume) the classifier; returns the path of RUN/visibility.safetensors."""
+    opts.check()
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    cfg = VisibilityConfig(patch_size=opts.patch_size, image_size=tuple(int(v) for v in opts.size))
+    out = Path(opts.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create run folder {out}: {exc.strerror or exc}") from None
+    ckpt_path, weights_path = out / "checkpoint.safetensors", out / "visibility.safetensors"
+
+    torch.manual_seed(opts.seed)
+    net = VisibilityNet(cfg)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
+    start = 0
+    if opts.resume and ckpt_path.is_file():
+        saved, state, extra, meta = read_checkpoint(ckpt_path, kind=KIND, config_type=VisibilityConfig)
+        if saved != cfg:
+            raise InputError(f"{ckpt_path} was trained with patch {saved.patch_size} at {saved.image_size}; "
+                             f"this run asks for patch {cfg.patch_size} at {cfg.image_size}")
+        load_state_checked(net, state, str(ckpt_path))
+        _restore_optimizer(optimizer, extra)
+        start = int(meta["step"])
+    elif opts.resume:
+        print(f"no checkpoint in {out}; starting from step 0")
+
+    bank = FrameBank.load(opts.data, size=cfg.image_size, crop_bottom=opts.crop_bottom, progress=opts.progress)
+    validator = None
+    if opts.val_every and opts.val_clips:
+        validator = VisibilityValidator(cfg.image_size, opts.val_clips, opts.val_frames, progress=opts.progress)
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(out / "tb"))
+    log = open(out / "log.jsonl", "a")
+    print(f"training the visibility classifier on {bank.num_frames} frames from {len(bank.clips)} videos, "
+          f"steps {start}..{opts.steps}, {torch.get_num_threads()} thread(s)")
+    mix = OcclusionMix()
+
+    def save(step: int) -> None:
+        meta = {"step": step, "options": {k: v for k, v in asdict(opts).items() if k != "progress"}}
+        save_checkpoint(ckpt_path, cfg, net.state_dict(), kind=KIND, extra=_flatten_optimizer(optimizer), meta=meta)
+        save_checkpoint(weights_path, cfg, net.state_dict(), kind=KIND, meta=meta)
+
+    bar = tqdm(total=opts.steps, initial=start, disable=not opts.progress, desc="train-visibility", unit="step")
+    step = start
+    net.train()
+    t_last, sums = time.perf_counter(), {"loss": 0.0, "correct": 0.0, "n": 0}
+    try:
+        while step < opts.steps:
+            rng = np.random.default_rng([opts.seed, step])
+            batch = make_visibility_batch(bank, opts.batch_size, cfg.patch_size, rng, mix)
+            for group in optimizer.param_groups:
+                group["lr"] = lr_at(step, opts)
+            logits = net(batch.ref, batch.cur)
+            loss = F.binary_cross_entropy_with_logits(logits, batch.label)
+            if not torch.isfinite(loss):
+                raise InputError(f"training stopped: non-finite loss at step {step}")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
+            optimizer.step()
+            step += 1
+            bar.update(1)
+            sums["loss"] += float(loss.detach()) * len(logits)
+            sums["correct"] += float(((logits.detach() > 0) == (batch.label > 0.5)).sum())
+            sums["n"] += len(logits)
+            if step % opts.log_every == 0 or step == opts.steps:
+                now = time.perf_counter()
+                rec = {"step": step, "loss": sums["loss"] / sums["n"], "accuracy": sums["correct"] / sums["n"],
+                       "lr": lr_at(step - 1, opts), "grad_norm": float(grad_norm),
+                       "sec_per_step": (now - t_last) * len(logits) / sums["n"]}
+                t_last, sums = now, {"loss": 0.0, "correct": 0.0, "n": 0}
+                if validator is not None and (step % opts.val_every == 0 or step == opts.steps):
+                    rec.update(validator(net))
+                    tqdm.write(f"step {step}: val_accuracy {rec['val_accuracy']:.4f}, "
+                               f"balanced {rec['val_balanced_accuracy']:.4f}")
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['accuracy']:.3f}")
+                for k, v in rec.items():
+                    if k != "step":
+                        writer.add_scalar(f"val/{k[4:]}" if k.startswith("val_") else f"train/{k}", v, step)
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+            if step % opts.checkpoint_every == 0 or step == opts.steps:
+                save(step)
+    except KeyboardInterrupt:
+        save(step)
+        print(f"\ninterrupted at step {step}; checkpoint saved, continue with --resume")
+        raise
+    finally:
+        bar.close()
+        writer.close()
+        log.close()
+        plot_visibility_curves(out / "log.jsonl", out / "training_curves.png")
+    return weights_path
+
+
+def _size(text: str) -> tuple[int, int]:
+    """'WxH' -> (H, W)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 320x256, got '{text}'") from None
+    return h, w
+
+
+def cmd_train_visibility(args: argparse.Namespace) -> int:
+    opts = VisibilityOptions(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                             patch_size=args.patch_size, size=args.size, crop_bottom=args.crop_bottom, seed=args.seed,
+                             checkpoint_every=args.checkpoint_every, val_every=args.val_every,
+                             val_clips=args.val_clips, threads=args.threads, resume=args.resume)
+    path = train_visibility(opts)
+    print(f"weights: {path}")
+    return 0
+
+
+def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register `train-visibility` on the `s3tracker` subcommand parsers."""
+    d = VisibilityOptions(data=[], out="")
+    v = subparsers.add_parser("train-visibility",
+                              help="train the visibility classifier on unlabelled video (synthetic occluders)")
+    v.add_argument("--data", nargs="+", required=True, help="videos, frame folders, STIR or SurgT folders")
+    v.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
+    v.add_argument("--steps", type=int, default=d.steps)
+    v.add_argument("--batch-size", type=int, default=d.batch_size)
+    v.add_argument("--lr", type=float, default=d.lr)
+    v.add_argument("--patch-size", type=int, default=d.patch_size, help="patch side P, px (multiple of 8)")
+    v.add_argument("--size", type=_size, default=d.size,
+                   help=f"WxH working size frames are resized to (default {d.size[1]}x{d.size[0]})")
+    v.add_argument("--crop-bottom", type=int, default=0, help="rows to drop at the bottom (a status bar)")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    v.add_argument("--val-every", type=int, default=d.val_every, help="validate every N steps (0: never)")
+    v.add_argument("--val-clips", type=int, default=d.val_clips,
+                   help=f"held-out synthetic clips for validation (seeds {VAL_SEED}..)")
+    v.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    v.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
+    v.set_defaults(func=cmd_train_visibility)
+    return v
