@@ -14,6 +14,7 @@ docs/failure_behaviour.md summarises these cases as a table.
 from __future__ import annotations
 
 import errno
+import functools
 import json
 import os
 import pickle
@@ -84,6 +85,16 @@ def _no_temporaries(folder: Path) -> None:
 def _queries(path: Path, rows: str) -> Path:
     path.write_text("t,x,y\n" + rows)
     return path
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """In-process torch work on one thread, like the child processes: modest CPU use beside
+    other work (two threads competing with a busy machine are many times slower)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture
@@ -158,9 +169,12 @@ def _frames_folder(folder: Path, n: int = 6, mode: str = "rgb", odd: int | None 
 def test_frame_folder_with_mixed_sizes_is_refused_without_output(tmp_path):
     folder = _frames_folder(tmp_path / "mixed", odd=3)
     out = tmp_path / "out.npz"
+    out.write_bytes(b"previous result")
     line = _refused(_track(folder, out), "frame_0003.png is 90x70")
     assert "96x80" in line
-    assert not out.exists()       # the error comes mid-way through tracking: nothing written
+    assert out.read_bytes() == b"previous result"     # the error comes mid-way through tracking
+    _refused(_track(folder, tmp_path / "new.npz"), "90x70")
+    assert not (tmp_path / "new.npz").exists()        # and no output is created
     _no_temporaries(tmp_path)
 
 
@@ -205,7 +219,7 @@ def test_ten_thousand_queries_with_lk(moving_video, tmp_path):
     n = 10_000
     q = np.stack([rng.integers(0, 12, n), rng.uniform(0, 95, n), rng.uniform(0, 79, n)], 1)
     path = tmp_path / "q.csv"
-    path.write_text("t,x,y\n" + "\n".join(f"{int(t)},{x!r},{y!r}" for t, x, y in q) + "\n")
+    path.write_text("t,x,y\n" + "\n".join(f"{int(t)},{float(x)!r},{float(y)!r}" for t, x, y in q) + "\n")
     out = tmp_path / "t.npz"
     proc = _track(moving_video, out, queries=path)
     assert proc.returncode == 0, proc.stderr
@@ -247,6 +261,37 @@ def test_unwritable_output_is_refused_before_tracking(case, needle, moving_video
     _no_temporaries(tmp_path)
 
 
+@pytest.mark.parametrize("args, needle", [
+    (["track", "{video}", "--grid", "0", "--output", "{out}", "--tracker", "lk"], "--grid: must be >= 1"),
+    (["track", "{video}", "--grid", "100000", "--output", "{out}", "--tracker", "lk"], f"at most {MAX_QUERIES}"),
+    (["track", "{video}", "--grid", "3"], "required: --output"),
+    (["track", "{video}", "--grid", "3", "--output", "{out}", "--device", "tpu"], "invalid choice: 'tpu'"),
+    (["track", "{video}", "--grid", "3", "--output", "{out}", "--checkpoint", "w.safetensors", "--tracker", "lk"],
+     "applies to"),
+    (["evaluate", "{tmp}", "--json", "{tmp}/e.json", "--max-clips", "0"], "--max-clips: must be >= 1"),
+    (["make-data", "{tmp}/d", "--size", "abc"], "expected WxH"),
+    (["train", "--data", "{video}", "--out", "{tmp}/r", "--steps", "0"], "--steps: must be >= 1"),
+    (["train", "--data", "{video}", "--out", "{tmp}/r", "--batch-size", "0"], "--batch-size: must be >= 1"),
+    (["train", "--data", "{video}", "--out", "{tmp}/r", "--gap", "0"], "--gap: must be >= 1"),
+    (["train", "--data", "{video}", "--out", "{tmp}/r", "--lr", "nan"], "--lr: must be a positive finite"),
+    (["train", "--data", "{video}", "--out", "{tmp}/r", "--checkpoint-every", "0"], "--checkpoint-every"),
+    (["train", "--data", "{video}", "--out", "{tmp}/r", "--seed", "-1"], "--seed: must be >= 0"),
+    (["train", "--data", "{video}", "--out", "{tmp}/r", "--steps", "2", "--size", "80x64", "--val-every", "0",
+      "--crop-bottom", "80", "--device", "cpu"], "removes every row"),
+    (["frobnicate"], "invalid choice: 'frobnicate'"),
+])
+def test_bad_options_are_one_line_exit_2(args, needle, moving_video, tmp_path):
+    fill = {"video": str(moving_video), "out": str(tmp_path / "o.npz"), "tmp": str(tmp_path)}
+    proc = _cli(*(a.format(**fill) for a in args))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and re.match(r"s3tracker( [a-z-]+)?: error: ", lines[0]) and needle in lines[0], \
+        proc.stderr
+    assert not (tmp_path / "o.npz").exists() and not (tmp_path / "e.json").exists()
+    run = tmp_path / "r"
+    assert not run.exists() or not any(run.iterdir())      # no checkpoint, log or curves
+
+
 def _stir_dataset(root: Path, start=((10, 10, 5, 4), (30, 20, 6, 6)), end=((40, 30, 3, 3),)) -> Path:
     seq = root / "1" / "left" / "seq01"
     (seq / "frames").mkdir(parents=True)
@@ -262,18 +307,24 @@ def _stir_dataset(root: Path, start=((10, 10, 5, 4), (30, 20, 6, 6)), end=((40, 
 
 @pytest.mark.parametrize("case, needle", [("missing-end-mask", "missing segmentation mask"),
                                           ("empty-start-mask", "start mask has no blobs"),
-                                          ("corrupt-start-mask", "cannot decode segmentation mask")])
+                                          ("corrupt-start-mask", "cannot decode segmentation mask"),
+                                          ("corrupt-video", "cannot decode video")])   # found mid-evaluation
 def test_evaluate_refuses_a_broken_stir_folder_and_writes_no_json(case, needle, tmp_path):
     seq = _stir_dataset(tmp_path / "ds", start=() if case == "empty-start-mask" else ((10, 10, 5, 4),))
     if case == "missing-end-mask":
         (seq / "segmentation" / "icgendseg.png").unlink()
     elif case == "corrupt-start-mask":
         (seq / "segmentation" / "icgstartseg.png").write_bytes(b"\x89PNG garbage")
-    js = tmp_path / "out" / "res.json"
-    js.parent.mkdir()
-    proc = _cli("evaluate", str(tmp_path / "ds"), "--tracker", "lk", "--json", str(js))
+    elif case == "corrupt-video":
+        (seq / "frames" / "0ms-400ms-visible.mp4").write_bytes(b"\x00garbage" * 50)
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = _cli("evaluate", str(tmp_path / "ds"), "--tracker", "lk", "--json", str(out / "res.json"))
     _refused(proc, needle)
-    assert not any((tmp_path / "out").iterdir())      # neither the JSON nor the positions file, no temporaries
+    assert not any(out.iterdir())         # neither the JSON nor the positions file, no temporaries
+    (out / "res.json").write_text("previous")
+    _refused(_cli("evaluate", str(tmp_path / "ds"), "--tracker", "lk", "--json", str(out / "res.json")), needle)
+    assert (out / "res.json").read_text() == "previous" and len(list(out.iterdir())) == 1
 
 
 def test_evaluate_works_on_a_sound_stir_folder(tmp_path):
@@ -301,7 +352,7 @@ def _only_input_error(reader, path: Path) -> None:
         reader(path)
     except InputError as exc:
         msg = str(exc)
-        assert msg and "\n" not in msg.strip() or len(msg) < 2000, msg
+        assert msg and "\n" not in msg and len(msg) < 1000, msg      # one line for the CLI to print
 
 
 def _in_temp_file(name: str, data: bytes):
@@ -392,7 +443,7 @@ def test_fuzz_surgt_yaml_arbitrary_bytes(data, reader):
 @FUZZ
 @given(data=st.one_of(_GT.map(_dump), _YAML_TEXT.map(str.encode)),
        reader=st.sampled_from([read_keypoint_gt, read_calibration]))
-def test_fuzz_surgt_keypoint_gt_structured(data, reader):
+def test_fuzz_surgt_yaml_structured(data, reader):
     d, p = _in_temp_file("gt_rectified_1.yaml", data)
     with d:
         _only_input_error(reader, p)
@@ -448,7 +499,23 @@ def test_sigkill_during_training_then_resume_equals_an_uninterrupted_run(moving_
     py = [sys.executable, "-m", "s3tracker"]
     full = subprocess.Popen(py + _train_args(moving_video, tmp_path / "full", n), env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    run = tmp_path / "killed"
+    try:
+        _kill_and_resume(py, n, moving_video, tmp_path / "killed")
+        assert full.wait(timeout=120) == 0, full.stderr.read()[-2000:]
+    finally:
+        if full.poll() is None:
+            full.kill()
+            full.wait()
+    a = _tensors(tmp_path / "full" / "checkpoint.safetensors")
+    b = _tensors(tmp_path / "killed" / "checkpoint.safetensors")
+    assert _saved_step(tmp_path / "killed" / "checkpoint.safetensors") == n
+    assert _saved_step(tmp_path / "full" / "checkpoint.safetensors") == n
+    assert a.keys() == b.keys() and any(k.startswith("optim.") for k in a)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k          # weights and optimiser moments, bitwise
+
+
+def _kill_and_resume(py: list[str], n: int, moving_video: Path, run: Path) -> None:
     victim = subprocess.Popen(py + _train_args(moving_video, run, n), env=ENV,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = run / "checkpoint.safetensors"
@@ -469,15 +536,12 @@ def test_sigkill_during_training_then_resume_equals_an_uninterrupted_run(moving_
     assert 2 <= killed_at < n, killed_at
     load_model(ckpt)                                 # the checkpoint left by the kill loads
     load_model(run / "model.safetensors")
+    # A kill during a save leaves that save's temporary (a hidden file); plant one for sure.
+    (run / ".checkpoint.k1ll3d.safetensors").write_bytes(b"half a checkpoint")
 
     proc = _cli(*_train_args(moving_video, run, n, "--resume"))
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert full.wait(timeout=120) == 0, full.stderr.read()[-2000:]
-    a, b = _tensors(tmp_path / "full" / "checkpoint.safetensors"), _tensors(ckpt)
-    assert _saved_step(ckpt) == _saved_step(tmp_path / "full" / "checkpoint.safetensors") == n
-    assert a.keys() == b.keys() and any(k.startswith("optim.") for k in a)
-    for k in a:
-        assert torch.equal(a[k], b[k]), k          # weights and optimiser moments, bitwise
+    _no_temporaries(run)                             # resuming removed them
 
 
 def _spy_training(monkeypatch, nan_steps):
@@ -539,7 +603,7 @@ def test_only_non_finite_losses_stop_training_with_one_line(moving_video, tmp_pa
     assert len(lines) == 1 and f"{MAX_BAD_STEPS} non-finite losses in a row" in lines[0], cap.err
     assert len(snaps) == MAX_BAD_STEPS                           # it stopped right there
     torch.manual_seed(0)
-    initial = S3Net(nets[-1].config if hasattr(nets[-1], "config") else _small_80x64()).state_dict()
+    initial = S3Net(_small_80x64()).state_dict()
     assert _equal_states(initial, nets[-1].state_dict())        # the weights never moved
     assert not (run / "checkpoint.safetensors").exists()         # nothing worth saving was written
 
@@ -649,11 +713,10 @@ def test_checkpoint_refusals_say_why(tmp_path):
         with pytest.raises(InputError) as ei:
             load_model(path)
         msg = str(ei.value)
-        assert needle in msg and str(path) in msg or needle in msg, (name, msg)
-        assert "\n" not in msg, (name, msg)
+        assert needle in msg and str(path) in msg and "\n" not in msg, (name, msg)
 
 
-def test_a_pickle_renamed_safetensors_is_refused_and_never_unpickled(tmp_path):
+def test_a_pickle_renamed_safetensors_is_refused_and_never_unpickled(moving_video, tmp_path):
     marker = tmp_path / "unpickled"
     plain = tmp_path / "plain.safetensors"
     plain.write_bytes(pickle.dumps({"model": _Tripwire(marker)}))
@@ -662,19 +725,22 @@ def test_a_pickle_renamed_safetensors_is_refused_and_never_unpickled(tmp_path):
     for path in (plain, zipped):
         with pytest.raises(InputError, match="not a safetensors checkpoint"):
             load_model(path)
-        proc = _track(Path("unused.mp4"), tmp_path / "o.npz", "--tracker", "s3", "--checkpoint", str(path))
-        assert proc.returncode == 2 and "Traceback" not in proc.stderr
+        _refused(_track(moving_video, tmp_path / "o.npz", "--tracker", "s3", "--checkpoint", str(path)),
+                 "not a safetensors checkpoint")
     assert not marker.exists()
+
+
+@functools.lru_cache(maxsize=1)
+def _tiny_checkpoint_bytes() -> bytes:
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as d:
+        return save_checkpoint(Path(d) / "t.safetensors", TINY, S3Net(TINY).state_dict()).read_bytes()
 
 
 @FUZZ
 @given(cut=st.integers(0, 10**6), flips=st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), max_size=4))
-def test_fuzz_damaged_checkpoint_files(cut, flips, _tiny_bytes=[]):
-    if not _tiny_bytes:
-        torch.manual_seed(0)
-        with tempfile.TemporaryDirectory() as d:
-            _tiny_bytes.append(save_checkpoint(Path(d) / "t.safetensors", TINY, S3Net(TINY).state_dict()).read_bytes())
-    data = bytearray(_tiny_bytes[0])
+def test_fuzz_damaged_checkpoint_files(cut, flips):
+    data = bytearray(_tiny_checkpoint_bytes())
     data = data[: cut % (len(data) + 1)] if cut % 3 else data
     for pos, value in flips:
         if data:
@@ -735,6 +801,10 @@ def no_network(monkeypatch):
 
 def test_tracking_and_training_never_touch_the_network(no_network, moving_video, tiny_checkpoint, tmp_path,
                                                        capsys):
+    with pytest.raises(OSError):                    # the guard works...
+        socket.create_connection(("example.org", 80))
+    assert no_network == ["socket.create_connection(('example.org', 80),)"]
+    no_network.clear()                              # ...and from here on nothing may trip it
     q = _queries(tmp_path / "q.csv", "0,40,40\n2,20,30\n")
     for tracker in (["--tracker", "lk"], ["--tracker", "s3", "--checkpoint", str(tiny_checkpoint)]):
         out = tmp_path / f"{tracker[1]}.npz"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import warnings
 from pathlib import Path
@@ -21,6 +22,29 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _count(low: int):
+    """An argparse type: an integer >= low."""
+    def integer(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got '{text}'") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+    return integer
+
+
+def _learning_rate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
 def _tracker_options(args: argparse.Namespace) -> dict:
     """--checkpoint and --device, which only the model tracker takes."""
     opts = {k: v for k in ("checkpoint", "device") if (v := getattr(args, k, None))}
@@ -32,7 +56,7 @@ def _tracker_options(args: argparse.Namespace) -> dict:
 def cmd_track(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from s3tracker.data.queries import grid_queries, read_queries
+    from s3tracker.data.queries import MAX_QUERIES, grid_queries, read_queries
     from s3tracker.data.video import open_video
     from s3tracker.errors import atomic_output, check_writable
     from s3tracker.tracking import make_tracker
@@ -42,6 +66,10 @@ def cmd_track(args: argparse.Namespace) -> int:
     if args.queries:
         queries = read_queries(args.queries, video.width, video.height, len(video))
     else:
+        largest = math.isqrt(MAX_QUERIES)
+        if not 1 <= args.grid <= largest:
+            raise InputError(f"--grid {args.grid}: the grid side must be in [1, {largest}] "
+                             f"(at most {MAX_QUERIES} points)")
         queries = grid_queries(args.grid, video.width, video.height)
     tracker = make_tracker(args.tracker, **_tracker_options(args))
     for out in filter(None, (args.output, args.overlay)):
@@ -98,15 +126,22 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors end like every bad input: one line on stderr, exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="s3tracker", description="Self-supervised point tracking for surgical video.")
+    p = _Parser(prog="s3tracker", description="Self-supervised point tracking for surgical video.")
     sub = p.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("track", help="track query points through a video")
     t.add_argument("video", help="video file, folder of numbered frames, or STIR sequence folder")
     q = t.add_mutually_exclusive_group(required=True)
     q.add_argument("--queries", help="CSV with header t,x,y (frame index, pixels) or JSON [[t,x,y],...]")
-    q.add_argument("--grid", type=int, help="track an N x N grid of points starting at frame 0")
+    q.add_argument("--grid", type=_count(1), help="track an N x N grid of points starting at frame 0")
     t.add_argument("--output", required=True, help="output .npz: tracks (T,N,2), visible (T,N), queries, latency_ms")
     t.add_argument("--overlay", help="also write an .mp4 with the tracked points drawn")
     t.add_argument("--tracker", default="s3", help="s3 (default), lk, dis or zero")
@@ -120,31 +155,31 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", required=True, help="output JSON; the STIRMetrics positions file is written beside it")
     e.add_argument("--checkpoint")
     e.add_argument("--device", choices=["cpu", "cuda"])
-    e.add_argument("--max-clips", type=int, help="evaluate only the first N clips")
+    e.add_argument("--max-clips", type=_count(1), help="evaluate only the first N clips")
     e.set_defaults(func=cmd_evaluate)
 
     m = sub.add_parser("make-data", help="generate synthetic surgical clips with exact ground truth (STIR layout)")
     m.add_argument("out")
-    m.add_argument("--clips", type=int, default=8)
-    m.add_argument("--frames", type=int, default=48)
+    m.add_argument("--clips", type=_count(1), default=8)
+    m.add_argument("--frames", type=_count(1), default=48)
     m.add_argument("--size", type=_size, default=(1280, 1024), help="WxH (default 1280x1024)")
-    m.add_argument("--seed", type=int, default=1000, help="first seed; evaluation >= 1000, training < 900")
-    m.add_argument("--points", type=int, default=48, help="query points per clip")
+    m.add_argument("--seed", type=_count(0), default=1000, help="first seed; evaluation >= 1000, training < 900")
+    m.add_argument("--points", type=_count(1), default=48, help="query points per clip")
     m.set_defaults(func=cmd_make_data)
 
     r = sub.add_parser("train", help="self-supervised training by contrastive random walks")
     r.add_argument("--data", nargs="+", required=True, help="videos, frame folders, STIR or SurgT folders")
     r.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
     r.add_argument("--config", default="small", choices=["small", "base"])
-    r.add_argument("--steps", type=int, default=2000)
-    r.add_argument("--batch-size", type=int, default=8)
+    r.add_argument("--steps", type=_count(1), default=2000)
+    r.add_argument("--batch-size", type=_count(1), default=8)
     r.add_argument("--size", type=_size, help="WxH the network sees (default: the config's)")
-    r.add_argument("--gap", type=int, default=2, help="largest frame gap k of the t -> t+k -> t cycles")
-    r.add_argument("--lr", type=float, default=4e-4)
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--checkpoint-every", type=int, default=100)
-    r.add_argument("--val-every", type=int, default=250)
-    r.add_argument("--crop-bottom", type=int, default=0, help="rows to drop at the bottom (a status bar)")
+    r.add_argument("--gap", type=_count(1), default=2, help="largest frame gap k of the t -> t+k -> t cycles")
+    r.add_argument("--lr", type=_learning_rate, default=4e-4)
+    r.add_argument("--seed", type=_count(0), default=0)
+    r.add_argument("--checkpoint-every", type=_count(1), default=100)
+    r.add_argument("--val-every", type=_count(0), default=250)
+    r.add_argument("--crop-bottom", type=_count(0), default=0, help="rows to drop at the bottom (a status bar)")
     r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
     r.add_argument("--device", choices=["cpu", "cuda"])
     r.set_defaults(func=cmd_train)

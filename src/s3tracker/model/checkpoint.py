@@ -65,6 +65,8 @@ def read_checkpoint(path: str | os.PathLike, kind: str = "s3net", config_type: t
         meta = json.loads(metadata.get("meta", "{}"))
     except (KeyError, TypeError, ValueError, RecursionError) as exc:   # JSONDecodeError is a ValueError
         raise InputError(f"checkpoint {path} has an unreadable config ({exc})") from None
+    except InputError as exc:   # a config that parses but does not describe a model this s3tracker builds
+        raise InputError(f"checkpoint {path}: {exc}") from None
     model = {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
     other = {k: v for k, v in tensors.items() if not k.startswith("model.")}
     return config, model, other, meta

@@ -65,7 +65,21 @@ class ModelConfig:
         if cfg.stride not in (4, 8) or cfg.dim % 4:
             raise InputError(f"checkpoint config is not a valid model (stride must be 4 or 8, dim a "
                              f"multiple of 4): {str(d)[:200]}")
+        if cfg.approx_parameters() > MAX_PARAMETERS:
+            raise InputError(f"checkpoint config describes a network of about {cfg.approx_parameters():.2g} "
+                             f"parameters, more than this s3tracker builds ({MAX_PARAMETERS:.0e})")
         return cfg
+
+    def approx_parameters(self) -> int:
+        """A lower estimate of the network's parameter count (convolutions and attention)."""
+        c1, c2, c3 = self.channels
+        convs = 36 * 3 * c1 + 18 * (c1 * c1 + c1 * c2 + c2 * c2 + c2 * c3 + c3 * c3) + c3 * self.dim
+        return convs + self.blocks * (8 + 2 * self.ffn_expansion) * self.dim ** 2
+
+
+MAX_PARAMETERS = 30_000_000
+"""The largest network (estimated by `ModelConfig.approx_parameters`) a checkpoint may
+describe: over ten times the "base" config, and small enough to build in memory."""
 
 
 CONFIGS: dict[str, ModelConfig] = {

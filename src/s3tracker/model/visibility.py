@@ -94,6 +94,8 @@ def extract_patches(frame: torch.Tensor, xy: torch.Tensor, size: int, scale: flo
         raise ValueError(f"expected a frame (1, 3, H, W) or (3, H, W), got {tuple(frame.shape)}")
     xy = torch.as_tensor(xy, dtype=torch.float32, device=frame.device).reshape(-1, 2)
     n = xy.shape[0]
+    if n == 0:
+        return frame.new_zeros((0, 3, size, size), dtype=torch.float32)
     pix = xy[:, None, None, :] + patch_offsets(size, scale, frame.device)         # (N, P, P, 2)
     out = _pixel_grid_sample(frame.float(), pix.reshape(1, n * size, size, 2))     # (1, 3, N*P, P)
     return out.reshape(3, n, size, size).permute(1, 0, 2, 3).contiguous()

@@ -68,6 +68,9 @@ class FrameBank:
                 if view is not None:
                     frame = view(frame)
                 if crop_bottom:
+                    if crop_bottom >= frame.shape[0]:
+                        raise InputError(f"--crop-bottom {crop_bottom} removes every row of {path} "
+                                         f"({frame.shape[0]} rows high)")
                     frame = frame[: frame.shape[0] - crop_bottom]
                 frames.append(cv2.resize(frame, (size[1], size[0]), interpolation=cv2.INTER_AREA))
             if len(frames) >= 2:

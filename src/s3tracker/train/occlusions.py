@@ -2,16 +2,16 @@
 
 A sample is (ref, cur, label): `ref` is a patch around a random point p of an unlabelled
 frame; `cur` shows the same tissue point in a "next frame": usually the same frame seen
-through a random small affine warp around p (exact correspondence), sometimes a frame 1-2
-steps away at the same pixel (real deformation and lighting change, approximate
-correspondence), always with a sub-pixel-to-2 px jitter so the classifier tolerates
-tracking error, and with photometric change. Then one of:
+through a random affine warp and a smooth elastic warp around p (exact correspondence at
+the centre), sometimes a frame 1-2 steps away at the same pixel (real deformation and
+lighting change, approximate correspondence), always with a sub-pixel-to-2 px jitter so
+the classifier tolerates tracking error, and with photometric change. Then one of:
 
 - clean: label 1 (label-preserving nuisances only);
 - instrument: a metallic or dark shaft, with a rounded tip, optional jaws, cylinder shading,
   a highlight stripe and a soft shadow on the tissue beside it;
 - smoke: dense opaque white-grey noise (whole patch or a soft-edged cloud);
-- glare: a saturated white blob;
+- glare: a large saturated white blob (over-exposure; radius >= P/5);
 - border: the point leaving the frame (black beyond a straight edge or a circular field);
 - wrong: a hard negative, `cur` from a far location (or another frame): a lost track.
 
@@ -19,8 +19,10 @@ Occluders are drawn in patch coordinates; the label is 0 exactly when the centre
 (P//2, P//2) is covered (coverage > 0.5) or outside the frame, or for a wrong match, and
 1 otherwise. Geometry is biased so that about two thirds of the occluders cover the centre:
 the rest teach that a nearby occluder is not an occlusion. Label-preserving nuisances on
-every class: light smoke, small specular spots away from the centre, instrument shadows,
-brightness/contrast/colour/gamma change, sensor noise and blur.
+every class: light smoke, specular highlight patterns (small saturated spots anywhere,
+the centre included, drawn independently on ref and cur: the tissue under a highlight is
+still visible), instrument shadows, a smooth illumination field, brightness/contrast/
+colour/gamma change, sensor noise and blur. These nuisances never enter `alpha`.
 """
 
 from __future__ import annotations
@@ -44,19 +46,21 @@ class OcclusionMix:
 
     same_frame: share of pairs whose `cur` comes from the same frame (exact correspondence);
     max_gap: largest frame gap otherwise; jitter: std of the position error, patch px
-    (clipped at 2.5 std); rotate: largest rotation, degrees; zoom: largest scale factor."""
+    (clipped at 2.5 std); rotate: largest rotation, degrees; zoom: largest scale factor;
+    elastic: largest amplitude of the smooth non-rigid warp, patch px (zero at the centre)."""
 
-    clean: float = 0.34
+    clean: float = 0.40
     instrument: float = 0.26
-    smoke: float = 0.09
-    glare: float = 0.05
+    smoke: float = 0.08
+    glare: float = 0.03
     border: float = 0.10
-    wrong: float = 0.16
+    wrong: float = 0.13
     same_frame: float = 0.7
     max_gap: int = 2
     jitter: float = 0.8
-    rotate: float = 20.0
-    zoom: float = 1.2
+    rotate: float = 25.0
+    zoom: float = 1.25
+    elastic: float = 1.5
 
     def probabilities(self) -> np.ndarray:
         p = np.array([getattr(self, k) for k in KINDS], dtype=np.float64)
@@ -126,7 +130,8 @@ def instrument_layer(g: torch.Generator, n: int, size: int, cover: float = 0.65
     r = torch.exp(_u(g, n, math.log(1.5), math.log(1.1 * size)))         # shaft half-width, px
     near = _coin(g, n, cover)
     off_near = _u(g, n, -0.85, 0.85) * r
-    off_far = torch.sign(_u(g, n, -1, 1)) * (r + _u(g, n, 1.0, 0.5 * size))
+    miss = torch.exp(_u(g, n, math.log(0.7), math.log(0.5 * size)))        # near misses are common
+    off_far = torch.sign(_u(g, n, -1, 1)) * (r + miss)
     off = torch.where(near, off_near, off_far)
     a = x * dx + y * dy                        # along the shaft (towards its tip)
     b = y * dx - x * dy - off                  # across, from its axis
@@ -185,32 +190,42 @@ def smoke_layer(g: torch.Generator, n: int, size: int, dense: bool = True) -> tu
     return alpha, (grey[:, None] * tint).clamp(0, 1)
 
 
-def glare_layer(g: torch.Generator, n: int, size: int, at_centre: float = 0.65, small: bool = False
+def glare_layer(g: torch.Generator, n: int, size: int, at_centre: float = 0.7
                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Saturated specular blobs -> alpha (n, P, P), colour (n, 3, P, P). `small` draws the
-    label-preserving kind: spots of radius 0.7-2.5 px placed away from the centre."""
+    """Large saturated blobs (over-exposure, radius P/5 to P/2) -> alpha (n, P, P), colour
+    (n, 3, P, P); about `at_centre` of them over the centre."""
     x, y = _grid(size)
-    if small:
-        rx = _u(g, n, 0.7, 2.5)
-        ry = rx * _u(g, n, 0.6, 1.4)
-        dist = rx.maximum(ry) + _u(g, n, 2.5, 0.5 * size)
-        phi = _u(g, n, 0, 2 * math.pi)
-        cx, cy = dist * torch.cos(phi), dist * torch.sin(phi)
-    else:
-        rx = _u(g, n, 2.5, 0.35 * size)
-        ry = rx * _u(g, n, 0.4, 1.0)
-        central = _coin(g, n, at_centre)
-        cx = torch.where(central, _u(g, n, -0.7, 0.7) * rx, _u(g, n, -0.5, 0.5) * size)
-        cy = torch.where(central, _u(g, n, -0.7, 0.7) * ry, _u(g, n, -0.5, 0.5) * size)
+    rx = _u(g, n, 0.2 * size, 0.5 * size)
+    ry = rx * _u(g, n, 0.5, 1.0)
+    central = _coin(g, n, at_centre)
+    cx = torch.where(central, _u(g, n, -0.8, 0.8) * rx, _u(g, n, -0.5, 0.5) * size)
+    cy = torch.where(central, _u(g, n, -0.8, 0.8) * ry, _u(g, n, -0.5, 0.5) * size)
     phi = _u(g, n, 0, math.pi)
     u = (x - cx) * torch.cos(phi) + (y - cy) * torch.sin(phi)
     v = (y - cy) * torch.cos(phi) - (x - cx) * torch.sin(phi)
     d = torch.sqrt((u / rx) ** 2 + (v / ry) ** 2)
-    alpha = (1.6 * (1 - d) + 0.5).clamp(0, 1)                 # saturated core, thin soft rim
-    halo = 0.35 * torch.exp(-((d - 1).clamp(min=0) / 0.6) ** 2) * (d > 1)
+    alpha = (3.0 * (1 - d) + 0.5).clamp(0, 1)                 # saturated core, thin soft rim
+    halo = 0.35 * torch.exp(-((d - 1).clamp(min=0) / 0.5) ** 2) * (d > 1)
     alpha = torch.maximum(alpha, halo)
     tint = torch.stack([torch.ones(n, 1, 1), _u(g, n, 0.93, 1.0), _u(g, n, 0.88, 1.0)], dim=1)
     return alpha, tint.expand(n, 3, size, size)
+
+
+def specular_pattern(g: torch.Generator, n: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Label-preserving highlight patterns on wet tissue: the bright tail of a smooth noise
+    field (irregular spots and streaks of a few px, anywhere) -> alpha (n, P, P), colour
+    (n, 3, P, P)."""
+    k = max(2, round(size / 32 * 5))
+    field = _smooth_noise(g, n, size, (k, 2 * k))
+    thr = _u(g, n, 0.6, 0.78)
+    alpha = (((field - thr) / _u(g, n, 0.04, 0.12)).clamp(0, 1) * _u(g, n, 0.6, 1.0))
+    tint = torch.stack([torch.ones(n, 1, 1), _u(g, n, 0.9, 1.0), _u(g, n, 0.85, 1.0)], dim=1)
+    return alpha, tint.expand(n, 3, size, size)
+
+
+def illumination_field(g: torch.Generator, n: int, size: int, strength: float = 0.35) -> torch.Tensor:
+    """(n, 1, P, P) smooth multiplicative gain around 1 (local shading change)."""
+    return (1 + _u(g, n, 0, strength)[:, None] * 2 * (_smooth_noise(g, n, size, (2, 4))[:, None] - 0.5))
 
 
 def border_mask(g: torch.Generator, n: int, size: int, outside: float = 0.65) -> torch.Tensor:
@@ -335,19 +350,23 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
         nw = int(wrong.sum())
         far = torch.tensor(rng.uniform([0, 0], [w - 1, h - 1], size=(nw, 2)), dtype=torch.float32)
         d = far - p[wrong]
-        mind = max(0.35 * patch * scale, 6.0 * scale)
+        mind = max(0.5 * patch * scale, 6.0 * scale)
         short = d.norm(dim=1) < mind
         d[short] = d[short] / d[short].norm(dim=1, keepdim=True).clamp(min=1e-3) * mind
         centre[wrong] = (p[wrong] + d).clamp(torch.tensor([0.0, 0.0]), torch.tensor([w - 1.0, h - 1.0]))
     half = int(math.ceil(0.5 * patch * scale * mix.zoom * 1.1 * math.sqrt(2))) + 3
     win, corner = _windows(ref_frames, p, half)
     ref = _pixel_grid_sample(win, p[:, None, None] - corner[:, None, None] + offs)          # (B, 3, P, P)
-    win, corner = _windows(cur_frames, centre, half)
-    cur = _pixel_grid_sample(win, centre[:, None, None] - corner[:, None, None]
-                             + torch.einsum("bij,pqj->bpqi", A, offs))
+    warp = torch.einsum("bij,pqj->bpqi", A, offs)
+    if mix.elastic > 0:   # smooth displacement, zero at the centre (the point stays put)
+        field = torch.stack([_smooth_noise(g, batch, patch, (3,)), _smooth_noise(g, batch, patch, (3,))], -1) - 0.5
+        field = field - field[:, patch // 2, patch // 2][:, None, None]
+        amp = mix.elastic * scale * torch.rand(batch, 1, 1, 1, generator=g)
+        warp = warp + 2 * amp * field
+    win, corner = _windows(cur_frames, centre, half + int(math.ceil(2 * mix.elastic * scale)))
+    cur = _pixel_grid_sample(win, centre[:, None, None] - corner[:, None, None] + warp)
 
     alpha = torch.zeros(batch, patch, patch)
-    x, y = _grid(patch)
     # label-preserving nuisances (any kind): shadows, light smoke, small spots, on ref too
     sel = torch.rand(batch, generator=g) < 0.15
     if sel.any():
@@ -358,10 +377,14 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
     if sel.any():
         a, col = smoke_layer(g, int(sel.sum()), patch, dense=False)
         cur[sel] = _composite(cur[sel], a, col)
-    sel = torch.rand(batch, generator=g) < 0.2
+    for img, share in ((ref, 0.3), (cur, 0.4)):   # highlights come and go, centre included
+        sel = torch.rand(batch, generator=g) < share
+        if sel.any():
+            a, col = specular_pattern(g, int(sel.sum()), patch)
+            img[sel] = _composite(img[sel], a, col)
+    sel = torch.rand(batch, generator=g) < 0.5
     if sel.any():
-        a, col = glare_layer(g, int(sel.sum()), patch, small=True)
-        cur[sel] = _composite(cur[sel], a, col)
+        cur[sel] = cur[sel] * illumination_field(g, int(sel.sum()), patch)
     sel = torch.rand(batch, generator=g) < 0.08
     if sel.any():   # an instrument near (not over) the reference point
         a, col, _ = instrument_layer(g, int(sel.sum()), patch, cover=0.0)

@@ -144,6 +144,10 @@ def train(opts: TrainOptions) -> Path:
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.safetensors"
+    if main_proc:   # temporaries left by a run killed while saving (atomic_output's names)
+        for pattern in (".checkpoint.*.safetensors", ".model.*.safetensors", ".training_curves.*.png"):
+            for stale in out.glob(pattern):
+                stale.unlink(missing_ok=True)
 
     torch.manual_seed(opts.seed)
     net = S3Net(cfg)

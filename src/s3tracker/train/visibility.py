@@ -192,8 +192,16 @@ def plot_visibility_curves(log_path: Path, png_path: Path) -> Path | None:
 def train_visibility(opts: VisibilityOptions) -> Path:
     """Train (or resume) the classifier; returns the path of RUN/visibility.safetensors."""
     opts.check()
+    threads = torch.get_num_threads()
     if opts.threads:
         torch.set_num_threads(opts.threads)
+    try:
+        return _train(opts)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(opts: VisibilityOptions) -> Path:
     cfg = VisibilityConfig(patch_size=opts.patch_size, image_size=tuple(int(v) for v in opts.size))
     out = Path(opts.out)
     try:

@@ -1,0 +1,102 @@
+"""The model tracker: streaming mechanics, visibility, rollback, the online API."""
+
+import resource
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from s3tracker.model import S3Net
+from s3tracker.model.config import ModelConfig
+from s3tracker.tracking import make_tracker
+from s3tracker.tracking.s3 import S3Tracker, default_checkpoint
+
+from conftest import texture
+
+TINY = ModelConfig("small", channels=(8, 8, 16), stride=8, dim=16, blocks=2, windows=2, ffn_expansion=1,
+                   image_size=(64, 80))
+
+
+def tiny_tracker(**kw) -> S3Tracker:
+    torch.manual_seed(0)
+    return S3Tracker(model=S3Net(TINY), **kw)
+
+
+def shifting(frames: int, width: int = 160, height: int = 128, step: float = 2.0, occlude=None) -> np.ndarray:
+    """(T, H, W, 3) texture moving right by `step` px a frame; `occlude(t)` -> (x0, y0, x1, y1) or None
+    paints a grey box (an instrument) for that frame."""
+    big = texture(height + 40, width + 40 + int(step * frames) + 4, seed=3)
+    out = []
+    for t in range(frames):
+        m = np.float32([[1, 0, step * t], [0, 1, 0]])
+        f = cv2.warpAffine(big, m, (big.shape[1], big.shape[0]))[20:20 + height, 20:20 + width].copy()
+        box = occlude(t) if occlude else None
+        if box:
+            x0, y0, x1, y1 = box
+            f[y0:y1, x0:x1] = (150, 150, 160)
+        out.append(f)
+    return np.stack(out)
+
+
+def test_online_session_equals_whole_video_and_late_queries_join():
+    frames = shifting(8)
+    queries = np.array([[0, 40, 40], [3, 60.5, 70], [7, 100, 50]], np.float64)
+    tracker = tiny_tracker(visibility=False)
+    tracks, visible = tracker.track(frames, queries)
+    session = tracker.online(queries)
+    for t, frame in enumerate(frames):
+        xy, vis = session.step(frame)
+        np.testing.assert_array_equal(xy, tracks[t])
+        np.testing.assert_array_equal(vis, visible[t])
+    assert not visible[:3, 1].any() and visible[3, 1]
+    np.testing.assert_array_equal(tracks[3, 1], [60.5, 70])
+    np.testing.assert_array_equal(tracks[7, 2], [100, 50])
+    np.testing.assert_array_equal(tracks[:3, 1], np.tile([60.5, 70], (3, 1)))     # before joining: the query
+
+
+def test_long_stream_keeps_memory_flat():
+    tracker = tiny_tracker()
+    rng = np.random.default_rng(0)
+    frames = [texture(64, 80, seed=s) for s in range(4)]
+    session = tracker.online(np.array([[0, 20, 20], [0, 40, 30], [0, 60, 50]], np.float64))
+    peak = []
+    for t in range(2000):
+        session.step(frames[int(rng.integers(4))])          # random jumps: points get lost and anchored
+        assert len(session.anchors) <= tracker.max_anchors
+        if t in (199, 1999):
+            peak.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+    assert peak[1] - peak[0] < 20_000         # KiB: no growth with the stream's length
+
+
+def _trained() -> S3Tracker:
+    try:
+        return S3Tracker(default_checkpoint(), visibility_checkpoint=None)
+    except Exception as exc:     # the packaged checkpoint is part of the installation
+        pytest.fail(f"default checkpoint unavailable: {exc}")
+
+
+def test_trained_model_follows_motion():
+    frames = shifting(10, step=3.0)
+    q = np.array([[0, 50, 50], [0, 80, 64], [0, 100, 80]], np.float64)
+    tracks, visible = make_tracker("s3-novis").track(frames, q)
+    expected = q[:, 1:] + np.array([3.0 * 9, 0])
+    assert np.abs(tracks[-1] - expected).max() < 2.0
+    assert visible.all()
+
+
+def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
+    # a grey instrument covers the point's tissue on frames 4..8 while the texture keeps moving
+    step = 2.0
+    box = lambda t: (40, 30, 120, 90) if 4 <= t <= 8 else None
+    frames = shifting(14, step=step, occlude=box)
+    q = np.array([[0, 70, 60]], np.float64)
+    truth = q[0, 1:] + np.array([step * 13, 0])
+    tracks, visible = make_tracker("s3").track(frames, q)
+    assert not visible[5:8, 0].any()                        # judged hidden under the occluder
+    assert visible[-1, 0]                                   # and visible again after it
+    err_rollback = np.linalg.norm(tracks[-1, 0] - truth)
+    chained, _ = make_tracker("s3-novis").track(frames, q)
+    err_chained = np.linalg.norm(chained[-1, 0] - truth)
+    assert err_rollback < 3.0
+    assert err_chained > 2 * err_rollback
