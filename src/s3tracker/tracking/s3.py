@@ -139,13 +139,17 @@ class S3Session(OnlineSession):
         return self.tk.model.encode(x)
 
     def _work_scale(self) -> float:
-        """Working-resolution pixels per full-resolution pixel."""
-        return self.tk.model.config.image_size[1] / self.width
+        """Working-resolution pixels per video pixel (at most 1: a video smaller than the
+        working size is measured in its own pixels)."""
+        return min(1.0, self.tk.model.config.image_size[1] / self.width)
 
-    def _refine(self, gray0: np.ndarray, gray1: np.ndarray, xy0: np.ndarray, coarse: np.ndarray) -> np.ndarray:
-        """Photometric refinement of coarse matches (n, 2) of points xy0 (n, 2) from gray0 to gray1."""
+    def _refine(self, gray0: np.ndarray, gray1: np.ndarray, xy0: np.ndarray, coarse: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Photometric refinement of coarse matches (n, 2) of points xy0 (n, 2) from gray0 to
+        gray1 -> (positions (n, 2), (n,) bool: the fit converged on texture near the coarse
+        match; where not, the coarse match is kept)."""
         if not self.tk.refine or len(xy0) == 0:
-            return coarse
+            return coarse, np.ones(len(xy0), bool)
         p0 = np.ascontiguousarray(xy0, np.float32).reshape(-1, 1, 2)
         p1 = np.ascontiguousarray(coarse, np.float32).reshape(-1, 1, 2).copy()
         p1, status, _ = cv2.calcOpticalFlowPyrLK(
@@ -153,22 +157,25 @@ class S3Session(OnlineSession):
             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
         p1 = p1.reshape(-1, 2)
         limit = self.tk.max_refine * self.tk.model.config.stride / self._work_scale()
-        ok = (status.reshape(-1) == 1) & (np.linalg.norm(p1 - coarse, axis=1) <= limit) & np.isfinite(p1).all(1)
-        return np.where(ok[:, None], p1, coarse).astype(np.float32)
+        ok = (status.reshape(-1) == 1) & np.isfinite(p1).all(1) & (np.linalg.norm(p1 - coarse, axis=1) <= limit)
+        return np.where(ok[:, None], p1, coarse).astype(np.float32), ok
 
-    def _judge(self, g0: torch.Tensor, g1: torch.Tensor, gray0: np.ndarray, gray1: np.ndarray,
-               start: np.ndarray, new: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """(n,) bool: visible at `new` (inside the frame; the reverse track, coarse walk and
-        refinement, returns to `start`; the classifier agrees)."""
+    def _match(self, g0: torch.Tensor, g1: torch.Tensor, gray0: np.ndarray, gray1: np.ndarray,
+               start: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Track points `start` (n, 2) from frame 0 of a pair to frame 1 -> (positions (n, 2),
+        visible (n,) bool). Visible: inside the frame and, with visibility on, the refinement
+        converged both ways, the reverse track returns within `cycle_threshold` working-
+        resolution pixels of `start`, and the classifier agrees."""
+        new, fit = self._refine(gray0, gray1, start, start + self.tk.flow_at(g0, g1, start, self.width, self.height))
         ok = inside(new, self.width, self.height)
         if not self.tk.visibility:
-            return ok
-        back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
+            return new, ok
+        back, fit_back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
         err = np.linalg.norm(back - start, axis=1) * self._work_scale()
-        ok &= err <= self.tk.cycle_threshold
+        ok &= fit & fit_back & (err <= self.tk.cycle_threshold)
         if self.tk.classifier is not None and len(idx):
             ok &= self._classify(idx, new) >= self.tk.classifier_threshold
-        return ok
+        return new, ok
 
     @torch.inference_mode()
     def _patches(self, xy: np.ndarray) -> torch.Tensor:
@@ -204,8 +211,7 @@ class S3Session(OnlineSession):
         hidden = self.started & (self.anchor_t >= 0)
         if len(chain):
             old = self.xy[chain].copy()
-            new = self._refine(self.prev_gray, gray, old, old + self.tk.flow_at(g_prev, g_cur, old, self.width, self.height))
-            ok = self._judge(g_prev, g_cur, self.prev_gray, gray, old, new, chain)
+            new, ok = self._match(g_prev, g_cur, self.prev_gray, gray, old, chain)
             self.xy[chain], self.visible[chain] = new, ok
             lost = chain[~ok]
             if self.tk.visibility and len(lost):
@@ -215,9 +221,7 @@ class S3Session(OnlineSession):
             idx = np.flatnonzero(hidden & (self.anchor_t == a))
             enc, a_gray = self.anchors[a]
             g_a, g_c = self.tk.model.pair(enc, cur)
-            start = self.anchor_xy[idx]
-            new = self._refine(a_gray, gray, start, start + self.tk.flow_at(g_a, g_c, start, self.width, self.height))
-            ok = self._judge(g_a, g_c, a_gray, gray, start, new, idx)
+            new, ok = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[idx], idx)
             self.xy[idx], self.visible[idx] = new, ok
             self.anchor_t[idx[ok]] = -1
         self._prune_anchors()
