@@ -47,7 +47,7 @@ def _learning_rate(text: str) -> float:
 
 def _tracker_options(args: argparse.Namespace) -> dict:
     """--checkpoint and --device, which only the model tracker takes."""
-    opts = {k: v for k in ("checkpoint", "device") if (v := getattr(args, k, None))}
+    opts = {k: v for k in ("checkpoint", "visibility_checkpoint", "device") if (v := getattr(args, k, None))}
     if opts and not args.tracker.startswith("s3"):
         raise InputError(f"--{'/--'.join(opts)} applies to the s3 trackers only")
     return opts
@@ -146,6 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--overlay", help="also write an .mp4 with the tracked points drawn")
     t.add_argument("--tracker", default="s3", help="s3 (default), lk, dis or zero")
     t.add_argument("--checkpoint", help="model checkpoint (.safetensors) for --tracker s3")
+    t.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for --tracker s3")
     t.add_argument("--device", choices=["cpu", "cuda"], help="device for --tracker s3 (default cpu)")
     t.set_defaults(func=cmd_track)
 
@@ -154,6 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--tracker", default="s3")
     e.add_argument("--json", required=True, help="output JSON; the STIRMetrics positions file is written beside it")
     e.add_argument("--checkpoint")
+    e.add_argument("--visibility-checkpoint")
     e.add_argument("--device", choices=["cpu", "cuda"])
     e.add_argument("--max-clips", type=_count(1), help="evaluate only the first N clips")
     e.set_defaults(func=cmd_evaluate)
@@ -183,6 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
     r.add_argument("--device", choices=["cpu", "cuda"])
     r.set_defaults(func=cmd_train)
+
+    from s3tracker.train.visibility import add_cli as add_train_visibility
+
+    add_train_visibility(sub)
     return p
 
 

@@ -183,12 +183,11 @@ class S3Session(OnlineSession):
 
         c = self.tk.classifier
         return extract_patches(self.image, torch.from_numpy(np.asarray(xy, np.float32)).to(self.image.device),
-                               c.patch_size, scale=c.patch_scale(self.width))
+                               c.patch_size, scale=self.width / c.config.image_size[1])
 
     @torch.inference_mode()
     def _classify(self, idx: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        cur = self._patches(xy)
-        return torch.sigmoid(self.tk.classifier(self.ref[torch.from_numpy(idx)], cur)).float().cpu().numpy()
+        return self.tk.classifier.probability(self.ref[torch.from_numpy(idx)], self._patches(xy)).float().cpu().numpy()
 
     # ---- OnlineSession hooks ---------------------------------------------------------
     def _observe(self, frame: np.ndarray) -> None:
