@@ -49,7 +49,7 @@ def _tracker_options(args: argparse.Namespace) -> dict:
     """--checkpoint and --device, which only the model tracker takes."""
     opts = {k: v for k in ("checkpoint", "visibility_checkpoint", "device") if (v := getattr(args, k, None))}
     if opts and not args.tracker.startswith("s3"):
-        raise InputError(f"--{'/--'.join(opts)} applies to the s3 trackers only")
+        raise InputError(f"--{'/--'.join(opts).replace('_', '-')} applies to the s3 trackers only")
     return opts
 
 

@@ -14,6 +14,7 @@ runs a whole video through the same path and times every frame.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -50,6 +51,31 @@ def iter_frames(video) -> tuple[Iterable[np.ndarray], int | None]:
         return video, None
 
 
+class SectionTimer:
+    """Accumulated wall time per named section, for `--profile` (off: no cost).
+
+        with timer("encoder"): ...      # timer.ms -> {"encoder": total ms, ...}
+    `sync` (e.g. torch.cuda.synchronize) is called at both ends of a timed section."""
+
+    def __init__(self, enabled: bool = False, sync=None):
+        self.enabled, self.sync, self.ms = enabled, sync, {}
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        if not self.enabled:
+            yield
+            return
+        if self.sync:
+            self.sync()
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            if self.sync:
+                self.sync()
+            self.ms[name] = self.ms.get(name, 0.0) + (time.perf_counter() - t0) * 1000.0
+
+
 class OnlineSession(ABC):
     """Streaming state for one set of queries. Subclasses implement `_advance` (move the
     points that have started onto the new frame) and `_join` (start new points)."""
@@ -62,6 +88,7 @@ class OnlineSession(ABC):
         self.visible = np.zeros(len(queries), dtype=bool)          # (N,) current visibility
         self.started = np.zeros(len(queries), dtype=bool)          # (N,) joined already
         self.t = 0                                                 # index of the next frame
+        self.timer = SectionTimer()                                # enable for a profile
 
     def step(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """frame (H, W, 3) uint8 RGB -> (xy (N, 2) float32 pixels, visible (N,) bool)."""

@@ -11,8 +11,10 @@ random-walk flow at its position (`S3Tracker.flow_at`). Then, per point:
 2. Visibility (`visibility`), two signals, both required:
    a. cycle check: the new position is tracked back to the previous frame (reverse walk,
       then refinement); the point is hidden when the return misses its start by more than
-      `cycle_threshold` pixels *at the working resolution* (default 0.5 px, i.e. 2 px at
-      1280 wide for the small model's 320-wide working size);
+      `cycle_threshold` pixels *at the working resolution* (default 6 px, 3/4 of a node of
+      the small model: 24 px at 1280 wide, as its working size is 320 wide; chosen on the
+      validation seeds 901 and 903, where tighter thresholds flagged visible points), or
+      when the refinement does not converge on texture in either direction;
    b. the visibility classifier (when its checkpoint is available): the point's
       reference patch (its appearance at its last visible frame) against the patch at its
       new position; hidden when the probability is below `classifier_threshold`.
@@ -66,7 +68,7 @@ class S3Tracker(Tracker):
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
                  visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
-                 radius: int = 2, cycle_threshold: float = 0.5, classifier_threshold: float = 0.5,
+                 radius: int = 2, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
                  max_refine: float = 0.75, max_anchors: int = 4, model: S3Net | None = None):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
@@ -132,11 +134,13 @@ class S3Session(OnlineSession):
     def _encode(self, frame: np.ndarray) -> torch.Tensor:
         self.height, self.width = frame.shape[:2]
         h, w = self.tk.model.config.image_size
-        small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
-        x = torch.from_numpy(small).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
-        if self.tk.classifier is not None:
-            self.image = torch.from_numpy(frame).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
-        return self.tk.model.encode(x)
+        with self.timer("resize"):
+            small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+            x = torch.from_numpy(small).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
+            if self.tk.classifier is not None:
+                self.image = torch.from_numpy(frame).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
+        with self.timer("encoder"):
+            return self.tk.model.encode(x)
 
     def _work_scale(self) -> float:
         """Working-resolution pixels per video pixel (at most 1: a video smaller than the
@@ -152,9 +156,10 @@ class S3Session(OnlineSession):
             return coarse, np.ones(len(xy0), bool)
         p0 = np.ascontiguousarray(xy0, np.float32).reshape(-1, 1, 2)
         p1 = np.ascontiguousarray(coarse, np.float32).reshape(-1, 1, 2).copy()
-        p1, status, _ = cv2.calcOpticalFlowPyrLK(
-            gray0, gray1, p0, p1, winSize=(21, 21), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+        with self.timer("refinement"):
+            p1, status, _ = cv2.calcOpticalFlowPyrLK(
+                gray0, gray1, p0, p1, winSize=(21, 21), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
         p1 = p1.reshape(-1, 2)
         limit = self.tk.max_refine * self.tk.model.config.stride / self._work_scale()
         ok = (status.reshape(-1) == 1) & np.isfinite(p1).all(1) & (np.linalg.norm(p1 - coarse, axis=1) <= limit)
@@ -166,15 +171,20 @@ class S3Session(OnlineSession):
         visible (n,) bool). Visible: inside the frame and, with visibility on, the refinement
         converged both ways, the reverse track returns within `cycle_threshold` working-
         resolution pixels of `start`, and the classifier agrees."""
-        new, fit = self._refine(gray0, gray1, start, start + self.tk.flow_at(g0, g1, start, self.width, self.height))
+        with self.timer("matching"):
+            coarse = start + self.tk.flow_at(g0, g1, start, self.width, self.height)
+        new, fit = self._refine(gray0, gray1, start, coarse)
         ok = inside(new, self.width, self.height)
         if not self.tk.visibility:
             return new, ok
-        back, fit_back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
+        with self.timer("visibility"):
+            coarse_back = new + self.tk.flow_at(g1, g0, new, self.width, self.height)
+        back, fit_back = self._refine(gray1, gray0, new, coarse_back)
         err = np.linalg.norm(back - start, axis=1) * self._work_scale()
         ok &= fit & fit_back & (err <= self.tk.cycle_threshold)
         if self.tk.classifier is not None and len(idx):
-            ok &= self._classify(idx, new) >= self.tk.classifier_threshold
+            with self.timer("visibility"):
+                ok &= self._classify(idx, new) >= self.tk.classifier_threshold
         return new, ok
 
     @torch.inference_mode()
@@ -205,7 +215,8 @@ class S3Session(OnlineSession):
     @torch.inference_mode()
     def _advance(self, frame: np.ndarray) -> None:
         cur, gray = self._encode(frame), to_gray(frame)
-        g_prev, g_cur = self.tk.model.pair(self.prev, cur)
+        with self.timer("transformer"):
+            g_prev, g_cur = self.tk.model.pair(self.prev, cur)
         chain = np.flatnonzero(self.started & (self.anchor_t < 0))
         hidden = self.started & (self.anchor_t >= 0)
         if len(chain):
@@ -219,7 +230,8 @@ class S3Session(OnlineSession):
         for a in sorted({int(v) for v in self.anchor_t[hidden]}):
             idx = np.flatnonzero(hidden & (self.anchor_t == a))
             enc, a_gray = self.anchors[a]
-            g_a, g_c = self.tk.model.pair(enc, cur)
+            with self.timer("rollback transformer"):
+                g_a, g_c = self.tk.model.pair(enc, cur)
             new, ok = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[idx], idx)
             self.xy[idx], self.visible[idx] = new, ok
             self.anchor_t[idx[ok]] = -1
@@ -227,7 +239,8 @@ class S3Session(OnlineSession):
         if self.tk.classifier is not None:
             seen = np.flatnonzero(self.started & self.visible)
             if len(seen):
-                self.ref[torch.from_numpy(seen)] = self._patches(self.xy[seen])
+                with self.timer("visibility"):
+                    self.ref[torch.from_numpy(seen)] = self._patches(self.xy[seen])
         self.prev, self.prev_gray = cur, gray
 
     def _prune_anchors(self) -> None:
