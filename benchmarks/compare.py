@@ -12,7 +12,6 @@ draws STIR accuracy against threshold to docs/stir_accuracy.png.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 from pathlib import Path
 

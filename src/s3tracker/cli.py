@@ -6,7 +6,6 @@ import argparse
 import math
 import sys
 import warnings
-from pathlib import Path
 
 from s3tracker.errors import InputError
 

@@ -24,8 +24,20 @@ def flow_image(flow: torch.Tensor) -> np.ndarray:
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 
 
-def plot_curves(log_path: Path, png_path: Path) -> Path | None:
-    """log.jsonl -> a PNG of loss, cycle accuracy and validation accuracy against steps."""
+Panel = tuple[str, list[tuple[str, str]], bool]      # (title, [(log key, label)], log-scale y)
+
+CRW_PANELS: list[Panel] = [
+    ("loss", [("loss", "total"), ("loss_cycle", "cycle CE"), ("loss_smooth", "smoothness")], True),
+    ("cycle accuracy (train)", [("cycle_acc", "cycle accuracy")], False),
+    ("validation tracking accuracy (held-out synthetic)",
+     [("val_delta_avg", "TAP-Vid $\\delta_{avg}$"), ("val_stir_delta_avg", "STIR $\\delta_{avg}$")], False),
+]
+
+
+def plot_log(log_path: Path, png_path: Path, panels: list[Panel]) -> Path | None:
+    """log.jsonl (one JSON object per logged step) -> a PNG with one panel per entry of
+    `panels`, each plotting its keys against steps (validation keys, logged rarely, with
+    markers). Returns None when there is nothing to plot yet."""
     if not Path(log_path).is_file():
         return None
     recs = [json.loads(line) for line in open(log_path) if line.strip()]
@@ -36,27 +48,26 @@ def plot_curves(log_path: Path, png_path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def series(key):
-        pts = [(r["step"], r[key]) for r in recs if key in r]
-        return zip(*pts) if pts else ((), ())
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for key, label in (("loss", "total"), ("loss_cycle", "cycle CE"), ("loss_smooth", "smoothness")):
-        axes[0].plot(*series(key), label=label)
-    axes[0].set_title("loss")
-    axes[0].set_yscale("log")
-    axes[0].legend()
-    axes[1].plot(*series("cycle_acc"))
-    axes[1].set_title("cycle accuracy (train)")
-    for key, label in (("val_delta_avg", "TAP-Vid $\\delta_{avg}$"), ("val_stir_delta_avg", "STIR $\\delta_{avg}$")):
-        axes[2].plot(*series(key), marker="o", label=label)
-    axes[2].set_title("validation tracking accuracy (held-out synthetic)")
-    axes[2].legend()
-    for ax in axes:
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 3.6))
+    for ax, (title, keys, log_y) in zip(np.atleast_1d(axes), panels):
+        for key, label in keys:
+            pts = [(r["step"], r[key]) for r in recs if key in r]
+            if pts:
+                ax.plot(*zip(*pts), label=label, marker="o" if key.startswith("val_") else None)
+        ax.set_title(title)
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
+        if log_y:
+            ax.set_yscale("log")
+        if len(keys) > 1:
+            ax.legend()
     fig.tight_layout()
     with atomic_output(png_path) as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
     return Path(png_path)
+
+
+def plot_curves(log_path: Path, png_path: Path) -> Path | None:
+    """The main trainer's curves: loss terms, cycle accuracy, validation accuracy."""
+    return plot_log(log_path, png_path, CRW_PANELS)

@@ -7,7 +7,6 @@ convention (>= 1000).
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from s3tracker.data.synthetic import render_clip

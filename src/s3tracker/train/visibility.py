@@ -28,9 +28,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from s3tracker.errors import InputError, atomic_output
+from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_state_checked, read_checkpoint, save_checkpoint
 from s3tracker.model.visibility import KIND, VisibilityConfig, VisibilityNet, extract_patches
+from s3tracker.train.curves import Panel, plot_log
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.occlusions import OcclusionMix, make_visibility_batch
 from s3tracker.train.trainer import _flatten_optimizer, _restore_optimizer
@@ -150,43 +151,17 @@ class VisibilityValidator:
                 "val_occluded_share": float(1 - labels.mean())}
 
 
+VISIBILITY_PANELS: list[Panel] = [
+    ("BCE loss", [("loss", "train"), ("val_loss", "validation")], True),
+    ("accuracy on synthetic occluders (train)", [("accuracy", "accuracy")], False),
+    ("validation (held-out synthetic clips)", [("val_accuracy", "accuracy"),
+     ("val_balanced_accuracy", "balanced accuracy"), ("val_occluded_recall", "occluded recall")], False),
+]
+
+
 def plot_visibility_curves(log_path: Path, png_path: Path) -> Path | None:
     """log.jsonl -> PNG of the loss, training accuracy and validation accuracies against steps."""
-    if not Path(log_path).is_file():
-        return None
-    recs = [json.loads(line) for line in open(log_path) if line.strip()]
-    if not recs:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    def series(key):
-        pts = [(r["step"], r[key]) for r in recs if key in r]
-        return zip(*pts) if pts else ((), ())
-
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    axes[0].plot(*series("loss"), label="train")
-    axes[0].plot(*series("val_loss"), marker="o", label="validation")
-    axes[0].set_title("BCE loss")
-    axes[0].set_yscale("log")
-    axes[0].legend()
-    axes[1].plot(*series("accuracy"))
-    axes[1].set_title("accuracy on synthetic occluders (train)")
-    for key, label in (("val_accuracy", "accuracy"), ("val_balanced_accuracy", "balanced accuracy"),
-                       ("val_occluded_recall", "occluded recall")):
-        axes[2].plot(*series(key), marker="o", label=label)
-    axes[2].set_title("validation (held-out synthetic clips)")
-    axes[2].legend()
-    for ax in axes:
-        ax.set_xlabel("step")
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    with atomic_output(png_path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
-    return Path(png_path)
+    return plot_log(log_path, png_path, VISIBILITY_PANELS)
 
 
 def train_visibility(opts: VisibilityOptions) -> Path:
