@@ -1,0 +1,38 @@
+"""benchmarks/latency.py end to end, at a tiny size, with the classical trackers only (no model)."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+LATENCY = Path(__file__).resolve().parents[1] / "benchmarks" / "latency.py"
+
+
+def test_latency_json_rows(tmp_path: Path):
+    out = tmp_path / "latency.json"
+    proc = subprocess.run(
+        [sys.executable, str(LATENCY), "--size", "160x128", "--frames", "8", "--warmup", "2",
+         "--trackers", "lk", "dis", "--threads", "1", "--json", str(out)],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "| lk | cpu | 160x128 | 32 |" in proc.stdout          # the Markdown table
+    report = json.loads(out.read_text())
+    assert report["machine"]["cpu"] and report["machine"]["logical_cpus"] >= 1
+    rows = report["rows"]
+    # lk on the 32 points and on the 30 x 30 grid, dis on the points only
+    assert [(r["tracker"], r["points"]) for r in rows] == [("lk", 32), ("lk", 900), ("dis", 32)]
+    for r in rows:
+        assert not r["error"]
+        for key in ("median_ms", "p95_ms", "fps", "peak_rss_mb", "ratio_to_lk", "resolution", "device"):
+            assert key in r, key
+        assert r["resolution"] == "160x128" and r["device"] == "cpu" and r["precision"] == "fp32"
+        assert r["median_ms"] > 0 and r["p95_ms"] >= r["median_ms"]
+        assert math.isclose(r["fps"], 1000.0 / r["median_ms"])
+        assert r["timed_frames"] == 6 and len(r["latency_ms"]) == 8
+        assert 0 < r["peak_rss_mb"] < 4096
+    lk32, lk900, dis = rows
+    assert lk32["ratio_to_lk"] == 1.0 and lk900["ratio_to_lk"] == 1.0
+    assert math.isclose(dis["ratio_to_lk"], dis["median_ms"] / lk32["median_ms"])
+    # ground truth exists for the clip's query points, not for the grid
+    assert lk32["mean_err_px"] is not None and lk32["mean_err_px"] >= 0 and lk900["mean_err_px"] is None
