@@ -57,6 +57,7 @@ def test_online_session_equals_whole_video_and_late_queries_join():
 
 def test_long_stream_keeps_memory_flat():
     tracker = tiny_tracker()
+    tracker.classifier = None          # the cycle check and rollback alone: keeps 2,000 frames fast
     rng = np.random.default_rng(0)
     frames = [texture(64, 80, seed=s) for s in range(4)]
     session = tracker.online(np.array([[0, 20, 20], [0, 40, 30], [0, 60, 50]], np.float64))

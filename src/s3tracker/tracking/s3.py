@@ -127,6 +127,7 @@ class S3Session(OnlineSession):
         self.anchor_xy = np.zeros((n, 2), np.float32)   # (N, 2) position at the anchor frame
         self.anchors: dict[int, tuple[torch.Tensor, np.ndarray]] = {}   # frame -> (encoding, grey)
         self.ref: torch.Tensor | None = None            # (N, 3, P, P) reference patches
+        self.cur: torch.Tensor | None = None            # (N, 3, P, P) patches at the latest positions
         self.image: torch.Tensor | None = None          # (1, 3, H, W) current frame in [0, 1]
 
     # ---- per-frame pieces ------------------------------------------------------------
@@ -197,7 +198,11 @@ class S3Session(OnlineSession):
 
     @torch.inference_mode()
     def _classify(self, idx: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        return self.tk.classifier.probability(self.ref[torch.from_numpy(idx)], self._patches(xy)).float().cpu().numpy()
+        """(n,) probability that points idx are visible at xy; their patches are kept in
+        self.cur, to become the reference of those judged visible."""
+        rows = torch.from_numpy(idx)
+        self.cur[rows] = self._patches(xy)
+        return self.tk.classifier.probability(self.ref[rows], self.cur[rows]).float().cpu().numpy()
 
     # ---- OnlineSession hooks ---------------------------------------------------------
     def _observe(self, frame: np.ndarray) -> None:
@@ -210,6 +215,7 @@ class S3Session(OnlineSession):
             patches = self._patches(self.xy[joining])
             if self.ref is None:
                 self.ref = torch.zeros((len(self.queries),) + tuple(patches.shape[1:]), device=patches.device)
+                self.cur = torch.zeros_like(self.ref)
             self.ref[torch.from_numpy(np.flatnonzero(joining))] = patches
 
     @torch.inference_mode()
@@ -236,11 +242,9 @@ class S3Session(OnlineSession):
             self.xy[idx], self.visible[idx] = new, ok
             self.anchor_t[idx[ok]] = -1
         self._prune_anchors()
-        if self.tk.classifier is not None:
-            seen = np.flatnonzero(self.started & self.visible)
-            if len(seen):
-                with self.timer("visibility"):
-                    self.ref[torch.from_numpy(seen)] = self._patches(self.xy[seen])
+        if self.tk.classifier is not None:       # every point judged visible was classified
+            seen = torch.from_numpy(np.flatnonzero(self.started & self.visible))
+            self.ref[seen] = self.cur[seen]
         self.prev, self.prev_gray = cur, gray
 
     def _prune_anchors(self) -> None:
