@@ -59,7 +59,7 @@ def plot_log(log_path: Path, png_path: Path, panels: list[Panel]) -> Path | None
         ax.grid(alpha=0.3)
         if log_y:
             ax.set_yscale("log")
-        if len(keys) > 1:
+        if len(keys) > 1 and ax.get_legend_handles_labels()[0]:
             ax.legend()
     fig.tight_layout()
     with atomic_output(png_path) as tmp:
