@@ -50,6 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
+from s3tracker.cli import parse_size
+
 S3_FAMILY = ("s3", "s3-novis", "s3-coarse")
 CLASSICAL = ("lk", "dis", "zero")
 GRID_TRACKERS = S3_FAMILY + ("lk",)          # the trackers also run on the grid
@@ -58,16 +60,6 @@ SEED = 1500
 
 
 # ---- small helpers ----------------------------------------------------------------------
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 1280x1024, got {text!r}") from None
-    if w < 32 or h < 32:
-        raise argparse.ArgumentTypeError(f"size must be at least 32x32, got {text!r}")
-    return w, h
-
-
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

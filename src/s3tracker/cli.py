@@ -10,8 +10,8 @@ import warnings
 from s3tracker.errors import InputError
 
 
-def _size(text: str) -> tuple[int, int]:
-    """'WxH' -> (W, H)."""
+def parse_size(text: str) -> tuple[int, int]:
+    """'WxH' -> (W, H) pixels; the argparse type of every --size option."""
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("out")
     m.add_argument("--clips", type=_count(1), default=8)
     m.add_argument("--frames", type=_count(1), default=48)
-    m.add_argument("--size", type=_size, default=(1280, 1024), help="WxH (default 1280x1024)")
+    m.add_argument("--size", type=parse_size, default=(1280, 1024), help="WxH (default 1280x1024)")
     m.add_argument("--seed", type=_count(0), default=1000, help="first seed; evaluation >= 1000, training < 900")
     m.add_argument("--points", type=_count(1), default=48, help="query points per clip")
     m.set_defaults(func=cmd_make_data)
@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", default="small", choices=["small", "base"])
     r.add_argument("--steps", type=_count(1), default=2000)
     r.add_argument("--batch-size", type=_count(1), default=8)
-    r.add_argument("--size", type=_size, help="WxH the network sees (default: the config's)")
+    r.add_argument("--size", type=parse_size, help="WxH the network sees (default: the config's)")
     r.add_argument("--gap", type=_count(1), default=2, help="largest frame gap k of the t -> t+k -> t cycles")
     r.add_argument("--lr", type=_learning_rate, default=4e-4)
     r.add_argument("--seed", type=_count(0), default=0)

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from s3tracker.cli import parse_size
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_state_checked, read_checkpoint, save_checkpoint
 from s3tracker.model.visibility import KIND, VisibilityConfig, VisibilityNet, extract_patches
@@ -270,18 +271,9 @@ def _train(opts: VisibilityOptions) -> Path:
     return weights_path
 
 
-def _size(text: str) -> tuple[int, int]:
-    """'WxH' -> (H, W)."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WxH, e.g. 320x256, got '{text}'") from None
-    return h, w
-
-
 def cmd_train_visibility(args: argparse.Namespace) -> int:
     opts = VisibilityOptions(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                             patch_size=args.patch_size, size=args.size, crop_bottom=args.crop_bottom, seed=args.seed,
+                             patch_size=args.patch_size, size=(args.size[1], args.size[0]), crop_bottom=args.crop_bottom, seed=args.seed,
                              checkpoint_every=args.checkpoint_every, val_every=args.val_every,
                              val_clips=args.val_clips, threads=args.threads, resume=args.resume)
     path = train_visibility(opts)
@@ -300,7 +292,7 @@ def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     v.add_argument("--batch-size", type=int, default=d.batch_size)
     v.add_argument("--lr", type=float, default=d.lr)
     v.add_argument("--patch-size", type=int, default=d.patch_size, help="patch side P, px (multiple of 8)")
-    v.add_argument("--size", type=_size, default=d.size,
+    v.add_argument("--size", type=parse_size, default=(d.size[1], d.size[0]),
                    help=f"WxH working size frames are resized to (default {d.size[1]}x{d.size[0]})")
     v.add_argument("--crop-bottom", type=int, default=0, help="rows to drop at the bottom (a status bar)")
     v.add_argument("--seed", type=int, default=0)
