@@ -1,6 +1,6 @@
 """Compare trackers on a generated evaluation set: the README's results table.
 
-    .venv/bin/python benchmarks/compare.py                  # zero, lk, dis, s3 at 1280x1024
+    .venv/bin/python benchmarks/compare.py      # zero, lk, dis, s3-coarse, s3-novis, s3 at 1280x1024
 
 Generates the evaluation set if it is not there yet (`s3tracker make-data data/eval
 --clips 8 --frames 48 --size 1280x1024 --seed 1000`: evaluation seeds are >= 1000, never
@@ -61,7 +61,7 @@ def plot(results: list[dict], path: Path) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default="data/eval")
-    p.add_argument("--trackers", nargs="+", default=["zero", "lk", "dis", "s3"])
+    p.add_argument("--trackers", nargs="+", default=["zero", "lk", "dis", "s3-coarse", "s3-novis", "s3"])
     p.add_argument("--out", default="outputs/compare", help="per-tracker JSON results")
     p.add_argument("--plot", default="docs/stir_accuracy.png")
     p.add_argument("--clips", type=int, default=8)
