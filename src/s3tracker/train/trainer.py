@@ -63,12 +63,18 @@ class TrainOptions:
     extra: dict = field(default_factory=dict)
 
 
+def warmup_cosine(step: int, peak: float, warmup: int, steps: int, floor: float) -> float:
+    """Learning rate at `step`: linear warm-up to `peak` over `warmup` steps, then cosine
+    decay to `floor` x peak at `steps`."""
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    frac = (step - warmup) / max(1, steps - warmup)
+    return peak * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+
+
 def lr_at(step: int, opts: TrainOptions) -> float:
     """Linear warm-up, then cosine decay to 5% of the peak."""
-    if step < opts.warmup:
-        return opts.lr * (step + 1) / opts.warmup
-    frac = (step - opts.warmup) / max(1, opts.steps - opts.warmup)
-    return opts.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+    return warmup_cosine(step, opts.lr, opts.warmup, opts.steps, floor=0.05)
 
 
 def _photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:

@@ -35,7 +35,7 @@ from s3tracker.model.visibility import KIND, VisibilityConfig, VisibilityNet, ex
 from s3tracker.train.curves import Panel, plot_log
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.occlusions import OcclusionMix, make_visibility_batch
-from s3tracker.train.trainer import _flatten_optimizer, _restore_optimizer
+from s3tracker.train.trainer import _flatten_optimizer, _restore_optimizer, warmup_cosine
 
 VAL_SEED = 950          # validation clips: 950..999 (training data < 950, evaluation >= 1000)
 MAX_VAL_CLIPS = 1000 - VAL_SEED
@@ -90,10 +90,7 @@ class VisibilityOptions:
 
 def lr_at(step: int, opts: VisibilityOptions) -> float:
     """Linear warm-up, then cosine decay to 2% of the peak."""
-    if step < opts.warmup:
-        return opts.lr * (step + 1) / opts.warmup
-    frac = (step - opts.warmup) / max(1, opts.steps - opts.warmup)
-    return opts.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+    return warmup_cosine(step, opts.lr, opts.warmup, opts.steps, floor=0.02)
 
 
 def binary_scores(logits: torch.Tensor, label: torch.Tensor) -> dict[str, float]:
