@@ -12,18 +12,21 @@ random-walk flow at its position (`S3Tracker.flow_at`). Then, per point:
    a. cycle check: the new position is tracked back to the previous frame (reverse walk,
       then refinement); the point is hidden when the return misses its start by more than
       `cycle_threshold` pixels *at the working resolution* (default 6 px, 3/4 of a node of
-      the small model: 24 px at 1280 wide, as its working size is 320 wide; chosen on the
-      validation seeds 901 and 903, where tighter thresholds flagged visible points), or
-      when the refinement does not converge on texture in either direction;
-   b. the visibility classifier (when its checkpoint is available): the point's
-      reference patch (its appearance at its last visible frame) against the patch at its
-      new position; hidden when the probability is below `classifier_threshold`.
+      the small model: 24 px at 1280 wide, as its working size is 320 wide);
+   b. the visibility classifier (when its checkpoint is available): the point's query-
+      frame patch (its appearance when it was asked for) against the patch at its new
+      position, both sampled from the working-size frame as in training. A visible point
+      is lost below `classifier_threshold` (0.5); a hidden point is visible again only at
+      `refind_threshold` (0.9), a hysteresis that keeps the edge of an occluder from
+      passing for the point.
 3. Rollback: a point judged hidden keeps an anchor, its last visible frame (encoding,
-   grey image) and position there. While hidden, it is matched from the anchor directly
-   (anchor -> current frame, with the same cycle check and classifier), not chained
-   through the occluder; when it is judged visible again, chaining resumes from the
-   re-found position. While hidden, the reported position is this anchor match: the
-   model's best guess of where the tissue point lies under the occluder.
+   grey image) and its position there. On every later frame it is matched from the anchor
+   directly (anchor -> current frame, with the same cycle check and classifier), and it is
+   re-found at that match when the match passes both checks; chaining then resumes from
+   the re-found position. While it stays hidden it is also chained (the chained track
+   becomes visible again only at the stricter threshold), and the reported position is
+   that chained track. The defaults were chosen on validation clips (seeds 900-905 at
+   1280x1024, `benchmarks/tune_visibility.py`), never on the evaluation seeds.
 
 At most `max_anchors` anchor frames are kept (memory stays constant in the video's
 length); when more are needed, the points of the oldest anchor go back to chaining.
@@ -69,14 +72,16 @@ class S3Tracker(Tracker):
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
                  visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
                  radius: int = 2, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
-                 max_refine: float = 0.75, max_anchors: int = 4, model: S3Net | None = None):
+                 refind_threshold: float = 0.9, max_refine: float = 0.75, max_anchors: int = 4,
+                 model: S3Net | None = None):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
         self.device = torch.device(device)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
         self.visibility, self.refine = visibility, refine
         self.radius, self.cycle_threshold = radius, cycle_threshold
-        self.classifier_threshold, self.max_refine, self.max_anchors = classifier_threshold, max_refine, max_anchors
+        self.classifier_threshold, self.refind_threshold = classifier_threshold, refind_threshold
+        self.max_refine, self.max_anchors = max_refine, max_anchors
         self.classifier = None
         if visibility:
             path = visibility_checkpoint or _packaged(DEFAULT_VISIBILITY)
@@ -126,9 +131,8 @@ class S3Session(OnlineSession):
         self.anchor_t = np.full(n, -1, dtype=np.int64)  # (N,) anchor frame of hidden points, -1 = chaining
         self.anchor_xy = np.zeros((n, 2), np.float32)   # (N, 2) position at the anchor frame
         self.anchors: dict[int, tuple[torch.Tensor, np.ndarray]] = {}   # frame -> (encoding, grey)
-        self.ref: torch.Tensor | None = None            # (N, 3, P, P) reference patches
-        self.cur: torch.Tensor | None = None            # (N, 3, P, P) patches at the latest positions
-        self.image: torch.Tensor | None = None          # (1, 3, H, W) current frame in [0, 1]
+        self.ref: torch.Tensor | None = None            # (N, 3, P, P) patches at the query frames
+        self.image: torch.Tensor | None = None          # (1, 3, h, w) current frame at working size, [0, 1]
 
     # ---- per-frame pieces ------------------------------------------------------------
     @torch.inference_mode()
@@ -138,8 +142,7 @@ class S3Session(OnlineSession):
         with self.timer("resize"):
             small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
             x = torch.from_numpy(small).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
-            if self.tk.classifier is not None:
-                self.image = torch.from_numpy(frame).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
+            self.image = x
         with self.timer("encoder"):
             return self.tk.model.encode(x)
 
@@ -148,13 +151,12 @@ class S3Session(OnlineSession):
         working size is measured in its own pixels)."""
         return min(1.0, self.tk.model.config.image_size[1] / self.width)
 
-    def _refine(self, gray0: np.ndarray, gray1: np.ndarray, xy0: np.ndarray, coarse: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
+    def _refine(self, gray0: np.ndarray, gray1: np.ndarray, xy0: np.ndarray, coarse: np.ndarray) -> np.ndarray:
         """Photometric refinement of coarse matches (n, 2) of points xy0 (n, 2) from gray0 to
-        gray1 -> (positions (n, 2), (n,) bool: the fit converged on texture near the coarse
-        match; where not, the coarse match is kept)."""
+        gray1 -> positions (n, 2); where the fit fails or moves more than `max_refine` nodes
+        from the coarse match, the coarse match is kept."""
         if not self.tk.refine or len(xy0) == 0:
-            return coarse, np.ones(len(xy0), bool)
+            return coarse
         p0 = np.ascontiguousarray(xy0, np.float32).reshape(-1, 1, 2)
         p1 = np.ascontiguousarray(coarse, np.float32).reshape(-1, 1, 2).copy()
         with self.timer("refinement"):
@@ -164,45 +166,45 @@ class S3Session(OnlineSession):
         p1 = p1.reshape(-1, 2)
         limit = self.tk.max_refine * self.tk.model.config.stride / self._work_scale()
         ok = (status.reshape(-1) == 1) & np.isfinite(p1).all(1) & (np.linalg.norm(p1 - coarse, axis=1) <= limit)
-        return np.where(ok[:, None], p1, coarse).astype(np.float32), ok
+        return np.where(ok[:, None], p1, coarse).astype(np.float32)
 
     def _match(self, g0: torch.Tensor, g1: torch.Tensor, gray0: np.ndarray, gray1: np.ndarray,
-               start: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Track points `start` (n, 2) from frame 0 of a pair to frame 1 -> (positions (n, 2),
-        visible (n,) bool). Visible: inside the frame and, with visibility on, the refinement
-        converged both ways, the reverse track returns within `cycle_threshold` working-
-        resolution pixels of `start`, and the classifier agrees."""
+               start: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Track points idx from `start` (n, 2) in frame 0 of a pair to frame 1 -> (positions
+        (n, 2), consistent (n,) bool, probability (n,) float). Consistent: inside the frame
+        and (with visibility on) the reverse track returns within `cycle_threshold` working-
+        resolution pixels of `start`. Probability: the classifier's that the point is visible
+        at its new position (1 without a classifier or with visibility off)."""
         with self.timer("matching"):
             coarse = start + self.tk.flow_at(g0, g1, start, self.width, self.height)
-        new, fit = self._refine(gray0, gray1, start, coarse)
+        new = self._refine(gray0, gray1, start, coarse)
         ok = inside(new, self.width, self.height)
+        prob = np.ones(len(new), np.float32)
         if not self.tk.visibility:
-            return new, ok
+            return new, ok, prob
         with self.timer("visibility"):
-            coarse_back = new + self.tk.flow_at(g1, g0, new, self.width, self.height)
-        back, fit_back = self._refine(gray1, gray0, new, coarse_back)
-        err = np.linalg.norm(back - start, axis=1) * self._work_scale()
-        ok &= fit & fit_back & (err <= self.tk.cycle_threshold)
-        if self.tk.classifier is not None and len(idx):
-            with self.timer("visibility"):
-                ok &= self._classify(idx, new) >= self.tk.classifier_threshold
-        return new, ok
+            back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
+            ok &= np.linalg.norm(back - start, axis=1) * self._work_scale() <= self.tk.cycle_threshold
+            if self.tk.classifier is not None and len(idx):
+                prob = self._classify(idx, new)
+        return new, ok, prob
 
     @torch.inference_mode()
     def _patches(self, xy: np.ndarray) -> torch.Tensor:
+        """(n, 3, P, P) classifier patches around xy (n, 2) video pixels, sampled from the
+        working-size frame (as in training: frames resized with area averaging)."""
         from s3tracker.model.visibility import extract_patches
 
-        c = self.tk.classifier
-        return extract_patches(self.image, torch.from_numpy(np.asarray(xy, np.float32)).to(self.image.device),
-                               c.patch_size, scale=self.width / c.config.image_size[1])
+        c, w = self.tk.classifier, self.image.shape[-1]
+        work = (np.asarray(xy, np.float32) + 0.5) * (w / self.width) - 0.5
+        return extract_patches(self.image, torch.from_numpy(work).to(self.image.device),
+                               c.patch_size, scale=w / c.config.image_size[1])
 
     @torch.inference_mode()
     def _classify(self, idx: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """(n,) probability that points idx are visible at xy; their patches are kept in
-        self.cur, to become the reference of those judged visible."""
-        rows = torch.from_numpy(idx)
-        self.cur[rows] = self._patches(xy)
-        return self.tk.classifier.probability(self.ref[rows], self.cur[rows]).float().cpu().numpy()
+        """(n,) probability that points idx are visible at xy, from their query-frame patch."""
+        ref = self.ref[torch.from_numpy(idx).to(self.ref.device)]
+        return self.tk.classifier.probability(ref, self._patches(xy)).float().cpu().numpy()
 
     # ---- OnlineSession hooks ---------------------------------------------------------
     def _observe(self, frame: np.ndarray) -> None:
@@ -215,36 +217,37 @@ class S3Session(OnlineSession):
             patches = self._patches(self.xy[joining])
             if self.ref is None:
                 self.ref = torch.zeros((len(self.queries),) + tuple(patches.shape[1:]), device=patches.device)
-                self.cur = torch.zeros_like(self.ref)
-            self.ref[torch.from_numpy(np.flatnonzero(joining))] = patches
+            self.ref[torch.from_numpy(np.flatnonzero(joining)).to(patches.device)] = patches
 
     @torch.inference_mode()
     def _advance(self, frame: np.ndarray) -> None:
         cur, gray = self._encode(frame), to_gray(frame)
         with self.timer("transformer"):
             g_prev, g_cur = self.tk.model.pair(self.prev, cur)
-        chain = np.flatnonzero(self.started & (self.anchor_t < 0))
-        hidden = self.started & (self.anchor_t >= 0)
-        if len(chain):
-            old = self.xy[chain].copy()
-            new, ok = self._match(g_prev, g_cur, self.prev_gray, gray, old, chain)
-            self.xy[chain], self.visible[chain] = new, ok
-            lost = chain[~ok]
-            if self.tk.visibility and len(lost):
+        idx = np.flatnonzero(self.started)
+        old = self.xy[idx].copy()
+        new, ok, prob = self._match(g_prev, g_cur, self.prev_gray, gray, old, idx)
+        was_visible = self.anchor_t[idx] < 0
+        # hysteresis: a visible point is lost below classifier_threshold; a hidden one is
+        # visible again at refind_threshold (here on its chained track, below from its anchor)
+        visible = ok & (prob >= np.where(was_visible, self.tk.classifier_threshold, self.tk.refind_threshold))
+        self.xy[idx], self.visible[idx] = new, visible
+        if self.tk.visibility:
+            lost = idx[was_visible & ~visible]
+            if len(lost):
                 self.anchors[self.t - 1] = (self.prev, self.prev_gray)
-                self.anchor_t[lost], self.anchor_xy[lost] = self.t - 1, old[~ok]
-        for a in sorted({int(v) for v in self.anchor_t[hidden]}):
-            idx = np.flatnonzero(hidden & (self.anchor_t == a))
+                self.anchor_t[lost], self.anchor_xy[lost] = self.t - 1, old[was_visible & ~visible]
+            self.anchor_t[idx[~was_visible & visible]] = -1       # visible again on its chained track
+        for a in sorted({int(v) for v in self.anchor_t if 0 <= v < self.t - 1}):   # not those lost just now
+            hid = np.flatnonzero(self.anchor_t == a)
             enc, a_gray = self.anchors[a]
             with self.timer("rollback transformer"):
                 g_a, g_c = self.tk.model.pair(enc, cur)
-            new, ok = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[idx], idx)
-            self.xy[idx], self.visible[idx] = new, ok
-            self.anchor_t[idx[ok]] = -1
+            a_new, a_ok, a_prob = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[hid], hid)
+            found = hid[a_ok & (a_prob >= self.tk.refind_threshold)]
+            self.xy[found] = a_new[a_ok & (a_prob >= self.tk.refind_threshold)]
+            self.visible[found], self.anchor_t[found] = True, -1
         self._prune_anchors()
-        if self.tk.classifier is not None:       # every point judged visible was classified
-            seen = torch.from_numpy(np.flatnonzero(self.started & self.visible))
-            self.ref[seen] = self.cur[seen]
         self.prev, self.prev_gray = cur, gray
 
     def _prune_anchors(self) -> None:
