@@ -1,0 +1,73 @@
+"""How the s3 tracker's visibility defaults were chosen: a sweep on validation clips.
+
+    .venv/bin/python benchmarks/tune_visibility.py                 # 6 clips, seeds 900-905, 1280x1024
+    .venv/bin/python benchmarks/tune_visibility.py --clips 2 --size 320x256 --frames 12
+
+Clips are rendered in memory with `render_clip` from the validation seeds (900..), never
+from the evaluation seeds (>= 1000) that the README's table uses. Each row runs the whole
+clip set through one tracker setting and prints TAP-Vid occlusion accuracy (OA), average
+Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a Markdown table. The
+rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alone, no
+rollback (`max_anchors=0`), and the thresholds on either side of the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from s3tracker.cli import parse_size
+from s3tracker.data.synthetic import render_clip
+from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
+from s3tracker.tracking import make_tracker
+
+SETTINGS: list[tuple[str, str, dict]] = [
+    ("lk", "lk", {}),
+    ("s3-novis", "s3-novis", {}),
+    ("s3 (defaults)", "s3", {}),
+    ("cycle check only", "s3", {"classifier": False}),
+    ("classifier only", "s3", {"cycle_threshold": float("inf")}),
+    ("no rollback", "s3", {"max_anchors": 0}),
+    ("cycle 3 px", "s3", {"cycle_threshold": 3.0}),
+    ("cycle 12 px", "s3", {"cycle_threshold": 12.0}),
+    ("classifier 0.3", "s3", {"classifier_threshold": 0.3}),
+    ("classifier 0.8", "s3", {"classifier_threshold": 0.8}),
+    ("re-find 0.5 (no hysteresis)", "s3", {"refind_threshold": 0.5}),
+    ("re-find 0.97", "s3", {"refind_threshold": 0.97}),
+]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--clips", type=int, default=6, help="validation clips, seeds 900.. (6)")
+    p.add_argument("--frames", type=int, default=48, help="frames per clip (48)")
+    p.add_argument("--points", type=int, default=64, help="query points per clip (64)")
+    p.add_argument("--size", type=parse_size, default=(1280, 1024), metavar="WxH", help="frame size (1280x1024)")
+    args = p.parse_args()
+    w, h = args.size
+    clips = [render_clip(900 + i, args.frames, w, h, points=args.points) for i in range(args.clips)]
+    print(f"{args.clips} validation clips (seeds 900-{899 + args.clips}), {args.frames} frames at {w}x{h}, "
+          f"{args.points} points each; torch {torch.__version__}, {torch.get_num_threads()} threads\n")
+    print("| setting | OA | AJ | TAP-Vid δavg | STIR δavg | s |\n|---|---|---|---|---|---|")
+    for label, name, options in SETTINGS:
+        options = dict(options)
+        use_classifier = options.pop("classifier", True)
+        tracker = make_tracker(name, **options)
+        if not use_classifier:
+            tracker.classifier = None
+        start, per_clip, dists = time.perf_counter(), [], []
+        for c in clips:
+            tracks, visible = tracker.track(c.frames, c.queries)
+            per_clip.append(tapvid_metrics(c.queries, c.tracks, c.visible, tracks, visible, w, h))
+            end = c.visible[-1]
+            dists.append(stir_clip_distances(tracks[-1][end], c.tracks[-1][end], width=w))
+        m = mean_metrics(per_clip)
+        print(f"| {label} | {m['occlusion_accuracy']:.3f} | {m['average_jaccard']:.3f} | {m['delta_avg']:.3f} | "
+              f"{stir_summary(dists)['delta_avg']:.3f} | {time.perf_counter() - start:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
