@@ -98,6 +98,8 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
     assert visible[-1, 0]                                   # and visible again after it
     err_rollback = np.linalg.norm(tracks[-1, 0] - truth)
     chained, _ = make_tracker("s3-novis").track(frames, q)
+    hidden = ~visible[:, 0]
+    np.testing.assert_array_equal(tracks[hidden, 0], chained[hidden, 0])   # reported while hidden: the chained track
     err_chained = np.linalg.norm(chained[-1, 0] - truth)
     assert err_rollback < 3.0
     assert err_chained > 2 * err_rollback

@@ -7,6 +7,8 @@ Both frames go through the same weights (stacked on the batch axis). Attention i
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -26,8 +28,16 @@ def _merge(x: torch.Tensor, windows: int, b: int, h: int, w: int) -> torch.Tenso
     return x.permute(0, 1, 3, 2, 4, 5).reshape(b, h, w, c)
 
 
-def _shift_mask(h: int, w: int, windows: int, device) -> torch.Tensor:
-    """(windows^2, L, L) bool, True where two tokens of a shifted window may attend."""
+@functools.lru_cache(maxsize=16)
+def _shift_mask(h: int, w: int, windows: int, device: torch.device, batch: int) -> torch.Tensor:
+    """(batch * windows^2, 1, L, L) bool, True where two tokens of a shifted window may
+    attend. Cached (a constant of the shapes), made outside inference mode so that a
+    mask first built while tracking can serve training too."""
+    with torch.inference_mode(False):
+        return _region_mask(h, w, windows, device).repeat(batch, 1, 1).unsqueeze(1)
+
+
+def _region_mask(h: int, w: int, windows: int, device: torch.device) -> torch.Tensor:
     wh, ww = h // windows, w // windows
     sh, sw = wh // 2, ww // 2
     region = torch.zeros(1, h, w, 1, device=device)
@@ -74,7 +84,7 @@ class AttentionLayer(nn.Module):
 
             q, k, v = split(q), split(k), split(v)
             if shift:
-                mask = _shift_mask(h, w, windows, x.device).repeat(b, 1, 1).unsqueeze(1)
+                mask = _shift_mask(h, w, windows, x.device, b)
         msg = F.scaled_dot_product_attention(q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1), attn_mask=mask)
         msg = msg.squeeze(1)
         if windows > 1:

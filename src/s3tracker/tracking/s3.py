@@ -25,7 +25,9 @@ random-walk flow at its position (`S3Tracker.flow_at`). Then, per point:
    re-found at that match when the match passes both checks; chaining then resumes from
    the re-found position. While it stays hidden it is also chained (the chained track
    becomes visible again only at the stricter threshold), and the reported position is
-   that chained track. The defaults were chosen on validation clips (seeds 900-905 at
+   that chained track. Re-finding is tried every `refind_every` (2) frames per anchor,
+   which halves its cost (a pair transformer pass per anchor) at no loss on the
+   validation clips; a point is re-found at most one frame late. The defaults were chosen on validation clips (seeds 900-905 at
    1280x1024, `benchmarks/tune_visibility.py`), never on the evaluation seeds.
 
 At most `max_anchors` anchor frames are kept (memory stays constant in the video's
@@ -72,16 +74,18 @@ class S3Tracker(Tracker):
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
                  visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
                  radius: int = 2, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
-                 refind_threshold: float = 0.9, max_refine: float = 0.75, max_anchors: int = 4,
-                 model: S3Net | None = None):
+                 refind_threshold: float = 0.9, refind_every: int = 2, max_refine: float = 0.75,
+                 max_anchors: int = 4, model: S3Net | None = None):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
+        if refind_every < 1 or max_anchors < 0:
+            raise InputError("refind_every must be at least 1 and max_anchors at least 0")
         self.device = torch.device(device)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
         self.visibility, self.refine = visibility, refine
         self.radius, self.cycle_threshold = radius, cycle_threshold
         self.classifier_threshold, self.refind_threshold = classifier_threshold, refind_threshold
-        self.max_refine, self.max_anchors = max_refine, max_anchors
+        self.max_refine, self.max_anchors, self.refind_every = max_refine, max_anchors, refind_every
         self.classifier = None
         if visibility:
             path = visibility_checkpoint or _packaged(DEFAULT_VISIBILITY)
@@ -238,7 +242,7 @@ class S3Session(OnlineSession):
                 self.anchors[self.t - 1] = (self.prev, self.prev_gray)
                 self.anchor_t[lost], self.anchor_xy[lost] = self.t - 1, old[was_visible & ~visible]
             self.anchor_t[idx[~was_visible & visible]] = -1       # visible again on its chained track
-        for a in sorted({int(v) for v in self.anchor_t if 0 <= v < self.t - 1}):   # not those lost just now
+        for a in sorted({int(v) for v in self.anchor_t if 0 <= v < self.t - 1 and (self.t - v) % self.tk.refind_every == 0}):
             hid = np.flatnonzero(self.anchor_t == a)
             enc, a_gray = self.anchors[a]
             with self.timer("rollback transformer"):
