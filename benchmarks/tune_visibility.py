@@ -36,6 +36,8 @@ SETTINGS: list[tuple[str, str, dict]] = [
     ("classifier 0.8", "s3", {"classifier_threshold": 0.8}),
     ("re-find 0.5 (no hysteresis)", "s3", {"refind_threshold": 0.5}),
     ("re-find 0.97", "s3", {"refind_threshold": 0.97}),
+    ("re-find every frame", "s3", {"refind_every": 1}),
+    ("4 anchors", "s3", {"max_anchors": 4}),
 ]
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from s3tracker.errors import InputError
 from s3tracker.model import S3Net
 from s3tracker.model.config import ModelConfig
 from s3tracker.tracking import make_tracker
@@ -103,3 +104,9 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
     err_chained = np.linalg.norm(chained[-1, 0] - truth)
     assert err_rollback < 3.0
     assert err_chained > 2 * err_rollback
+
+
+@pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}])
+def test_bad_rollback_options_are_refused(options):
+    with pytest.raises(InputError):
+        make_tracker("s3", **options)

@@ -27,11 +27,13 @@ random-walk flow at its position (`S3Tracker.flow_at`). Then, per point:
    becomes visible again only at the stricter threshold), and the reported position is
    that chained track. Re-finding is tried every `refind_every` (2) frames per anchor,
    which halves its cost (a pair transformer pass per anchor) at no loss on the
-   validation clips; a point is re-found at most one frame late. The defaults were chosen on validation clips (seeds 900-905 at
-   1280x1024, `benchmarks/tune_visibility.py`), never on the evaluation seeds.
+   validation clips; a point is re-found at most one frame late.
 
-At most `max_anchors` anchor frames are kept (memory stays constant in the video's
-length); when more are needed, the points of the oldest anchor go back to chaining.
+At most `max_anchors` (2) anchor frames are kept (memory and time stay bounded, whatever
+the video's length); when more are needed, the points of the oldest anchor give up
+re-finding and stay on their chained tracks, hidden until these pass `refind_threshold`.
+The defaults were chosen on validation clips (seeds 900-905 at 1280x1024,
+`benchmarks/tune_visibility.py`), never on the evaluation seeds.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ class S3Tracker(Tracker):
                  visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
                  radius: int = 2, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
                  refind_threshold: float = 0.9, refind_every: int = 2, max_refine: float = 0.75,
-                 max_anchors: int = 4, model: S3Net | None = None):
+                 max_anchors: int = 2, model: S3Net | None = None):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
         if refind_every < 1 or max_anchors < 0:
