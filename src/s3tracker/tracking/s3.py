@@ -233,26 +233,26 @@ class S3Session(OnlineSession):
         idx = np.flatnonzero(self.started)
         old = self.xy[idx].copy()
         new, ok, prob = self._match(g_prev, g_cur, self.prev_gray, gray, old, idx)
-        was_visible = self.anchor_t[idx] < 0
+        was_visible = self.visible[idx]
         # hysteresis: a visible point is lost below classifier_threshold; a hidden one is
         # visible again at refind_threshold (here on its chained track, below from its anchor)
         visible = ok & (prob >= np.where(was_visible, self.tk.classifier_threshold, self.tk.refind_threshold))
         self.xy[idx], self.visible[idx] = new, visible
         if self.tk.visibility:
-            lost = idx[was_visible & ~visible]
-            if len(lost):
+            lost = was_visible & ~visible
+            if lost.any():
                 self.anchors[self.t - 1] = (self.prev, self.prev_gray)
-                self.anchor_t[lost], self.anchor_xy[lost] = self.t - 1, old[was_visible & ~visible]
+                self.anchor_t[idx[lost]], self.anchor_xy[idx[lost]] = self.t - 1, old[lost]
             self.anchor_t[idx[~was_visible & visible]] = -1       # visible again on its chained track
-        for a in sorted({int(v) for v in self.anchor_t if 0 <= v < self.t - 1 and (self.t - v) % self.tk.refind_every == 0}):
+        due = {int(a) for a in self.anchor_t if 0 <= a < self.t - 1 and (self.t - a) % self.tk.refind_every == 0}
+        for a in sorted(due):                                     # re-find hidden points from their anchors
             hid = np.flatnonzero(self.anchor_t == a)
             enc, a_gray = self.anchors[a]
             with self.timer("rollback transformer"):
                 g_a, g_c = self.tk.model.pair(enc, cur)
             a_new, a_ok, a_prob = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[hid], hid)
-            found = hid[a_ok & (a_prob >= self.tk.refind_threshold)]
-            self.xy[found] = a_new[a_ok & (a_prob >= self.tk.refind_threshold)]
-            self.visible[found], self.anchor_t[found] = True, -1
+            sure = a_ok & (a_prob >= self.tk.refind_threshold)
+            self.xy[hid[sure]], self.visible[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], True, -1
         self._prune_anchors()
         self.prev, self.prev_gray = cur, gray
 
@@ -263,5 +263,5 @@ class S3Session(OnlineSession):
                 del self.anchors[a]
         while len(self.anchors) > self.tk.max_anchors:
             oldest = min(self.anchors)
-            self.anchor_t[self.anchor_t == oldest] = -1       # back to chaining, still hidden
+            self.anchor_t[self.anchor_t == oldest] = -1       # chained only, still hidden
             del self.anchors[oldest]
