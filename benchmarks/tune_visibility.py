@@ -35,7 +35,8 @@ SETTINGS: list[tuple[str, str, dict]] = [
     ("classifier 0.3", "s3", {"classifier_threshold": 0.3}),
     ("classifier 0.8", "s3", {"classifier_threshold": 0.8}),
     ("re-find 0.5 (no hysteresis)", "s3", {"refind_threshold": 0.5}),
-    ("re-find 0.97", "s3", {"refind_threshold": 0.97}),
+    ("re-find 0.9", "s3", {"refind_threshold": 0.9}),
+    ("re-find 0.99", "s3", {"refind_threshold": 0.99}),
     ("re-find every frame", "s3", {"refind_every": 1}),
     ("4 anchors", "s3", {"max_anchors": 4}),
 ]

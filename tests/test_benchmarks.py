@@ -1,4 +1,4 @@
-"""benchmarks/latency.py end to end, at a tiny size, with the classical trackers only (no model)."""
+"""The benchmark scripts end to end, at tiny sizes: latency.py (classical trackers only) and tune_visibility.py."""
 
 import json
 import math
@@ -36,3 +36,16 @@ def test_latency_json_rows(tmp_path: Path):
     assert math.isclose(dis["ratio_to_lk"], dis["median_ms"] / lk32["median_ms"])
     # ground truth exists for the clip's query points, not for the grid
     assert lk32["mean_err_px"] is not None and lk32["mean_err_px"] >= 0 and lk900["mean_err_px"] is None
+
+
+def test_tune_visibility_prints_every_setting():
+    tune = LATENCY.with_name("tune_visibility.py")
+    proc = subprocess.run([sys.executable, str(tune), "--clips", "1", "--frames", "5", "--points", "6",
+                           "--size", "160x128"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| ") and not line.startswith("| setting")]
+    labels = [line.split(" | ")[0][2:] for line in rows]
+    assert labels[:3] == ["lk", "s3-novis", "s3 (defaults)"] and "no rollback" in labels and len(labels) == 15
+    for line in rows:                 # OA, AJ, delta_avg and STIR delta_avg are fractions
+        values = [float(v) for v in line.strip("| ").split(" | ")[1:5]]
+        assert all(0.0 <= v <= 1.0 for v in values), line

@@ -17,10 +17,10 @@ random-walk flow at its position (`S3Tracker.flow_at`). Then, per point:
       frame patch (its appearance when it was asked for) against the patch at its new
       position, both sampled from the working-size frame as in training. A visible point
       is lost below `classifier_threshold` (0.5); a hidden point is visible again only at
-      `refind_threshold` (0.9), a hysteresis that keeps the edge of an occluder from
+      `refind_threshold` (0.97), a hysteresis that keeps the edge of an occluder from
       passing for the point.
 3. Rollback: a point judged hidden keeps an anchor, its last visible frame (encoding,
-   grey image) and its position there. On every later frame it is matched from the anchor
+   grey image) and its position there. On later frames it is matched from the anchor
    directly (anchor -> current frame, with the same cycle check and classifier), and it is
    re-found at that match when the match passes both checks; chaining then resumes from
    the re-found position. While it stays hidden it is also chained (the chained track
@@ -76,7 +76,7 @@ class S3Tracker(Tracker):
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
                  visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
                  radius: int = 2, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
-                 refind_threshold: float = 0.9, refind_every: int = 2, max_refine: float = 0.75,
+                 refind_threshold: float = 0.97, refind_every: int = 2, max_refine: float = 0.75,
                  max_anchors: int = 2, model: S3Net | None = None):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
