@@ -38,6 +38,7 @@ def _shift_mask(h: int, w: int, windows: int, device: torch.device, batch: int) 
 
 
 def _region_mask(h: int, w: int, windows: int, device: torch.device) -> torch.Tensor:
+    """(windows^2, L, L) bool: the shifted-window regions that may attend to each other."""
     wh, ww = h // windows, w // windows
     sh, sw = wh // 2, ww // 2
     region = torch.zeros(1, h, w, 1, device=device)
