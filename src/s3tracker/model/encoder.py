@@ -11,14 +11,17 @@ _STD = (0.229, 0.224, 0.225)
 
 
 class ResidualBlock(nn.Module):
-    def __init__(self, cin: int, cout: int, stride: int):
+    """Two 3x3 convs, each followed by `norm` (instance norm here, batch norm in the
+    visibility classifier), with a 1x1 projection shortcut where the shape changes."""
+
+    def __init__(self, cin: int, cout: int, stride: int, norm: type[nn.Module] = nn.InstanceNorm2d):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-        self.norm1 = nn.InstanceNorm2d(cout)
+        self.norm1 = norm(cout)
         self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-        self.norm2 = nn.InstanceNorm2d(cout)
+        self.norm2 = norm(cout)
         self.relu = nn.ReLU(inplace=True)
-        self.skip = (nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.InstanceNorm2d(cout))
+        self.skip = (nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), norm(cout))
                      if stride != 1 or cin != cout else nn.Identity())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

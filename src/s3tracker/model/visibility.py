@@ -24,6 +24,7 @@ from torch import nn
 
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_state_checked, read_checkpoint
+from s3tracker.model.encoder import ResidualBlock
 
 KIND = "visibility"
 
@@ -101,25 +102,6 @@ def extract_patches(frame: torch.Tensor, xy: torch.Tensor, size: int, scale: flo
     return out.reshape(3, n, size, size).permute(1, 0, 2, 3).contiguous()
 
 
-class _Block(nn.Module):
-    """Residual block: two 3x3 convs with batch norm, projection shortcut when needed."""
-
-    def __init__(self, cin: int, cout: int, stride: int):
-        super().__init__()
-        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(cout)
-        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
-        self.bn2 = nn.BatchNorm2d(cout)
-        self.short = None
-        if stride != 1 or cin != cout:
-            self.short = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
-        y = self.bn2(self.conv2(y))
-        return F.relu(y + (x if self.short is None else self.short(x)), inplace=True)
-
-
 class VisibilityNet(nn.Module):
     """forward(ref (B, 3, P, P), cur (B, 3, P, P) in [0, 1]) -> (B,) visibility logits."""
 
@@ -129,7 +111,8 @@ class VisibilityNet(nn.Module):
         self.patch_size = config.patch_size
         c0, c1, c2, c3 = config.channels
         self.stem = nn.Sequential(nn.Conv2d(9, c0, 3, 1, 1, bias=False), nn.BatchNorm2d(c0), nn.ReLU(inplace=True))
-        self.stages = nn.Sequential(_Block(c0, c1, 2), _Block(c1, c2, 2), _Block(c2, c3, 2))
+        self.stages = nn.Sequential(*(ResidualBlock(a, b, 2, norm=nn.BatchNorm2d)
+                                      for a, b in ((c0, c1), (c1, c2), (c2, c3))))
         side = config.patch_size // 8
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(c3 * side * side, config.hidden), nn.ReLU(inplace=True),
                                   nn.Linear(config.hidden, 1))
