@@ -52,24 +52,35 @@ def _tracker_options(args: argparse.Namespace) -> dict:
     return opts
 
 
+def _positive_seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got '{text}'") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text}")
+    return value
+
+
 def cmd_track(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from s3tracker.data.queries import MAX_QUERIES, grid_queries, read_queries
     from s3tracker.data.video import open_video
     from s3tracker.errors import atomic_output, check_writable
     from s3tracker.tracking import make_tracker
+    from s3tracker.tracking.live import prepare_queries, run_track, uses_stream_loop
     from s3tracker.tracking.overlay import write_overlay
 
+    if uses_stream_loop(args):      # camera, stream URL, '-', or frame by frame (--jsonl, --frames, --pace, ...)
+        return run_track(args, _tracker_options(args))
+    for flag in ("timeout", "source_option"):
+        if getattr(args, flag):
+            raise InputError(f"--{flag.replace('_', '-')} applies to live sources (camera:N, /dev/videoN, "
+                             "a stream URL, '-') only")
+    if not args.output:
+        raise InputError("give --output OUT.npz (or --jsonl PATH for results frame by frame)")
     video = open_video(args.video)
-    if args.queries:
-        queries = read_queries(args.queries, video.width, video.height, len(video))
-    else:
-        largest = math.isqrt(MAX_QUERIES)
-        if not 1 <= args.grid <= largest:
-            raise InputError(f"--grid {args.grid}: the grid side must be in [1, {largest}] "
-                             f"(at most {MAX_QUERIES} points)")
-        queries = grid_queries(args.grid, video.width, video.height)
+    queries, fov = prepare_queries(args, video.width, video.height, len(video), lambda: next(iter(video)))
     tracker = make_tracker(args.tracker, **_tracker_options(args))
     for out in filter(None, (args.output, args.overlay)):
         check_writable(out)        # fail now, before tracking, if an output cannot be written
@@ -79,9 +90,11 @@ def cmd_track(args: argparse.Namespace) -> int:
         k = int(late[0])
         raise InputError(f"query {k} has t = {queries[k, 0]:g}, but only {len(result.tracks)} frames of "
                          f"{args.video} could be decoded")
+    if fov is not None:            # points outside the field of view count as hidden
+        result.visible &= fov.contains(result.tracks)
     with atomic_output(args.output) as tmp, open(tmp, "wb") as f:
         np.savez(f, tracks=result.tracks, visible=result.visible, queries=queries.astype(np.float32),
-                 latency_ms=result.latency_ms)
+                 latency_ms=result.latency_ms, t=np.arange(len(result.tracks), dtype=np.int64))
     print(f"tracks: {args.output}  ({len(queries)} points, {len(result.tracks)} frames, "
           f"median {np.median(result.latency_ms):.1f} ms/frame)")
     if args.overlay:
@@ -115,9 +128,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.size:
         w, h = args.size
         size = (h, w)
-    opts = TrainOptions(data=args.data, out=args.out, config=args.config, steps=args.steps,
+    opts = TrainOptions(data=args.data, out=args.out, config=args.config, stage=args.stage, view=args.view,
+                        steps=args.steps,
                         batch_size=args.batch_size, size=size, gap=args.gap, lr=args.lr, seed=args.seed,
-                        checkpoint_every=args.checkpoint_every, val_every=args.val_every,
+                        checkpoint_every=args.checkpoint_every, val_every=args.val_every, val_clips=args.val_clips,
                         crop_bottom=args.crop_bottom, resume=args.resume, device=args.device or "auto",
                         progress=sys.stderr.isatty())
     path = train(opts)
@@ -136,17 +150,40 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="s3tracker", description="Self-supervised point tracking for surgical video.")
     sub = p.add_subparsers(dest="command", required=True)
 
-    t = sub.add_parser("track", help="track query points through a video")
-    t.add_argument("video", help="video file, folder of numbered frames, or STIR sequence folder")
+    t = sub.add_parser("track", help="track query points through a video, a camera or a live stream")
+    t.add_argument("video", metavar="SOURCE",
+                   help="video file, folder of numbered frames or STIR sequence folder; or live: camera:N, "
+                        "/dev/videoN, a stream URL (rtsp/rtmp/udp/tcp/srt/http(s)://...) or - (standard input)")
     q = t.add_mutually_exclusive_group(required=True)
-    q.add_argument("--queries", help="CSV with header t,x,y (frame index, pixels) or JSON [[t,x,y],...]")
+    q.add_argument("--queries", help="CSV with header t,x,y (frame index, pixels) or JSON [[t,x,y],...]; on a "
+                                     "live source t counts frames from the first one received")
     q.add_argument("--grid", type=_count(1), help="track an N x N grid of points starting at frame 0")
-    t.add_argument("--output", required=True, help="output .npz: tracks (T,N,2), visible (T,N), queries, latency_ms")
+    t.add_argument("--output", help="output .npz: tracks (T,N,2), visible (T,N), queries, latency_ms, t (T,)")
     t.add_argument("--overlay", help="also write an .mp4 with the tracked points drawn")
+    t.add_argument("--jsonl", metavar="PATH", help="one JSON line per frame as it is tracked (- = standard output): "
+                                                   "t, pts_s, latency_ms, skipped, corrupt, points [[x,y,visible]]")
     t.add_argument("--tracker", default="s3", help="s3 (default), lk, dis or zero")
     t.add_argument("--checkpoint", help="model checkpoint (.safetensors) for --tracker s3")
     t.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for --tracker s3")
     t.add_argument("--device", choices=["cpu", "cuda"], help="device for --tracker s3 (default cpu)")
+    f = t.add_mutually_exclusive_group()
+    f.add_argument("--mask", metavar="PNG", help="field-of-view mask (nonzero = tissue): --grid points start "
+                                                 "inside it, points outside it count as hidden")
+    f.add_argument("--fov", choices=["auto"], help="auto: find the field of view in the first frame (the "
+                                                   "large bright region) and use it as --mask does")
+    t.add_argument("--fov-margin", type=_count(0), metavar="PX",
+                   help="--fov auto: grid points start this far inside the field of view (default 3%% of the "
+                        "shorter side)")
+    t.add_argument("--realtime", action="store_true", help="live: decode in a reader thread and track the newest "
+                                                           "frame, skipping frames when the tracker falls behind")
+    t.add_argument("--pace", action="store_true", help="deliver frames no faster than their timestamps "
+                                                       "(replay a recording or a pipe as if live)")
+    t.add_argument("--duration", type=_positive_seconds, metavar="S", help="stop S seconds after the first frame")
+    t.add_argument("--frames", type=_count(1), metavar="N", help="stop after the source's first N frames")
+    t.add_argument("--timeout", type=_positive_seconds, metavar="S",
+                   help="live: give up opening, or end a stalled stream, after S s without a frame (default 10)")
+    t.add_argument("--source-option", action="append", metavar="KEY=VALUE",
+                   help="FFmpeg input option, repeatable (e.g. rtsp_transport=tcp, video_size=1280x1024)")
     t.set_defaults(func=cmd_track)
 
     e = sub.add_parser("evaluate", help="STIR protocol (and TAP-Vid where dense ground truth exists)")
@@ -171,15 +208,19 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("train", help="self-supervised training by contrastive random walks")
     r.add_argument("--data", nargs="+", required=True, help="videos, frame folders, STIR or SurgT folders")
     r.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
-    r.add_argument("--config", default="small", choices=["small", "base"])
+    r.add_argument("--stage", default="coarse", choices=["coarse", "fine"],
+                   help="coarse: the global matcher (default); fine: the local sub-pixel stage")
+    r.add_argument("--config", default="small", choices=["small", "base"], help="coarse model size")
+    r.add_argument("--view", type=_count(40), default=64, help="fine stage: side of the training views, samples")
     r.add_argument("--steps", type=_count(1), default=2000)
     r.add_argument("--batch-size", type=_count(1), default=8)
-    r.add_argument("--size", type=parse_size, help="WxH the network sees (default: the config's)")
+    r.add_argument("--size", type=parse_size, help="WxH the network sees (default: the config's; fine: 640x512)")
     r.add_argument("--gap", type=_count(1), default=2, help="largest frame gap k of the t -> t+k -> t cycles")
     r.add_argument("--lr", type=_learning_rate, default=4e-4)
     r.add_argument("--seed", type=_count(0), default=0)
     r.add_argument("--checkpoint-every", type=_count(1), default=100)
     r.add_argument("--val-every", type=_count(0), default=250)
+    r.add_argument("--val-clips", type=_count(0), default=2, help="held-out synthetic clips (seeds 900+) to validate on")
     r.add_argument("--crop-bottom", type=_count(0), default=0, help="rows to drop at the bottom (a status bar)")
     r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
     r.add_argument("--device", choices=["cpu", "cuda"])
