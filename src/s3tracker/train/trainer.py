@@ -30,7 +30,7 @@ from s3tracker.model.config import get_config
 from s3tracker.model.network import S3Net
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.objective import CycleObjective
-from s3tracker.train.views import apply_view, random_views, warp_labels
+from s3tracker.train.views import apply_view, photometric, random_views, warp_labels
 
 MAX_BAD_STEPS = 5
 
@@ -40,9 +40,11 @@ class TrainOptions:
     data: list[str]
     out: str
     config: str = "small"
+    stage: str = "coarse"                    # "coarse": the global matcher S3Net; "fine": FineNet
     steps: int = 2000
     batch_size: int = 8
-    size: tuple[int, int] | None = None      # (H, W); default: the config's image_size
+    size: tuple[int, int] | None = None      # (H, W); coarse: the config's image_size; fine: the frames' size
+    view: int = 64                           # fine: side of the square views, samples
     gap: int = 2
     lr: float = 4e-4
     weight_decay: float = 1e-4
@@ -77,16 +79,6 @@ def lr_at(step: int, opts: TrainOptions) -> float:
     return warmup_cosine(step, opts.lr, opts.warmup, opts.steps, floor=0.05)
 
 
-def _photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
-    """Per-image brightness/contrast/colour jitter of (B, 3, H, W) in [0, 1]."""
-    b = x.shape[0]
-    gain = 1 + 0.2 * (2 * torch.rand(b, 1, 1, 1, generator=g) - 1)
-    colour = 1 + 0.05 * (2 * torch.rand(b, 3, 1, 1, generator=g) - 1)
-    bias = 0.05 * (2 * torch.rand(b, 1, 1, 1, generator=g) - 1)
-    mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    return ((x - mean) * gain * colour + mean + bias).clamp(0, 1)
-
-
 def make_batch(bank: FrameBank, opts: TrainOptions, size: tuple[int, int], step: int, rank: int, grid: tuple[int, int]):
     """The views, targets and masks of one step, drawn from (seed, rank, step) only."""
     rng = np.random.default_rng([opts.seed, rank, step])
@@ -94,11 +86,70 @@ def make_batch(bank: FrameBank, opts: TrainOptions, size: tuple[int, int], step:
     img_t, img_k = bank.sample(opts.batch_size, opts.gap, rng)
     theta_f = random_views(opts.batch_size, g)
     theta_b = random_views(opts.batch_size, g)
-    vf_t = _photometric(apply_view(img_t, theta_f, size), g)
-    vf_k = _photometric(apply_view(img_k, theta_f, size), g)
-    vb_t = _photometric(apply_view(img_t, theta_b, size), g)
+    vf_t = photometric(apply_view(img_t, theta_f, size), g)
+    vf_k = photometric(apply_view(img_k, theta_f, size), g)
+    vb_t = photometric(apply_view(img_t, theta_b, size), g)
     target, valid = warp_labels(theta_f, theta_b, *grid)
     return vf_t, vf_k, vb_t, target, valid
+
+
+@dataclass
+class Stage:
+    """What differs between training the coarse matcher and the fine stage: the config and
+    network, the objective (called as objective(*batch, smooth_weight, with_accuracy) ->
+    (loss, stats, flow or None)), the size (H, W) frames are held at, and one step's batch
+    drawn from (bank, step, rank) only."""
+
+    config: object
+    kind: str
+    net: torch.nn.Module
+    objective: torch.nn.Module
+    bank_size: tuple[int, int]
+    batch: object
+    validator: object
+
+
+def build_stage(opts: TrainOptions) -> Stage:
+    if opts.stage == "fine":
+        from s3tracker.model.fine import KIND, FineConfig, FineNet
+        from s3tracker.train.local_cycle import LocalCycleObjective, fine_batch
+
+        cfg = FineConfig()
+        size = tuple(opts.size) if opts.size is not None else (cfg.width * 4 // 5, cfg.width)
+        if opts.view < 2 * 16 + 8 or min(size) < opts.view * 2:
+            raise InputError(f"--view {opts.view} must be at least 40 samples and at most half the frame size {size}")
+        radius = 5
+        net = FineNet(cfg)
+
+        def batch(bank: FrameBank, step: int, rank: int):
+            rng = np.random.default_rng([opts.seed, rank, step])
+            img_t, img_k = bank.sample(opts.batch_size, opts.gap, rng)
+            return fine_batch(img_t, img_k, opts.view, radius, rng)
+
+        def validator():
+            from s3tracker.train.validation import FineValidator
+
+            return FineValidator(opts.val_clips)
+
+        return Stage(cfg, KIND, net, LocalCycleObjective(net, radius), size, batch, validator)
+    if opts.stage != "coarse":
+        raise InputError(f"unknown training stage '{opts.stage}' (choose coarse or fine)")
+    cfg = get_config(opts.config)
+    if opts.size is not None:
+        cfg = type(cfg)(**{**cfg.to_dict(), "image_size": tuple(opts.size)})
+    size = cfg.image_size
+    if size[0] % (cfg.stride * cfg.windows) or size[1] % (cfg.stride * cfg.windows):
+        raise InputError(f"--size must be a multiple of {cfg.stride * cfg.windows} in both dimensions")
+    grid = (size[0] // cfg.stride, size[1] // cfg.stride)
+    net = S3Net(cfg)
+
+    def validator():
+        from s3tracker.train.validation import Validator
+
+        return Validator(size, opts.val_clips)
+
+    return Stage(cfg, "s3net", net, CycleObjective(net), (int(size[0] * 1.25), int(size[1] * 1.25)),
+                 lambda bank, step, rank: make_batch(bank, opts, size, step, rank, grid), validator)
 
 
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
@@ -140,13 +191,9 @@ def train(opts: TrainOptions) -> Path:
     """Train (or resume) a model; returns the path of the weights-only file."""
     rank, world, device = _setup_distributed(opts.device)
     main_proc = rank == 0
-    cfg = get_config(opts.config)
-    if opts.size is not None:
-        cfg = type(cfg)(**{**cfg.to_dict(), "image_size": tuple(opts.size)})
-    size = cfg.image_size
-    if size[0] % (cfg.stride * cfg.windows) or size[1] % (cfg.stride * cfg.windows):
-        raise InputError(f"--size must be a multiple of {cfg.stride * cfg.windows} in both dimensions")
-    grid = (size[0] // cfg.stride, size[1] // cfg.stride)
+    torch.manual_seed(opts.seed)
+    stage = build_stage(opts)
+    cfg, net = stage.config, stage.net
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path = out / "checkpoint.safetensors"
@@ -155,18 +202,16 @@ def train(opts: TrainOptions) -> Path:
             for stale in out.glob(pattern):
                 stale.unlink(missing_ok=True)
 
-    torch.manual_seed(opts.seed)
-    net = S3Net(cfg)
-    objective = CycleObjective(net).to(device)
+    objective = stage.objective.to(device)
     if device.type == "cuda":
         objective = objective.to(memory_format=torch.channels_last)
     optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     start = 0
     if opts.resume and ckpt_path.is_file():
-        saved_cfg, state, extra, meta = read_checkpoint(ckpt_path)
-        if saved_cfg != cfg:
-            raise InputError(f"{ckpt_path} was trained with config {saved_cfg.name} {saved_cfg.image_size}; "
-                             f"this run asks for {cfg.name} {cfg.image_size}")
+        saved_cfg, state, extra, meta = read_checkpoint(ckpt_path, kind=stage.kind, config_type=type(cfg))
+        if saved_cfg != cfg or meta["options"].get("size") != (list(opts.size) if opts.size else None):
+            raise InputError(f"{ckpt_path} was trained with config {saved_cfg.name} {meta['options'].get('size')}; "
+                             f"this run asks for {cfg.name} {opts.size}")
         load_state_checked(net, state, str(ckpt_path))
         _restore_optimizer(optimizer, {k: v.to(device) for k, v in extra.items()})
         start = int(meta["step"])
@@ -174,7 +219,7 @@ def train(opts: TrainOptions) -> Path:
         print(f"no checkpoint in {out}; starting from step 0")
     model = DistributedDataParallel(objective) if world > 1 else objective
 
-    bank = FrameBank.load(opts.data, size=(int(size[0] * 1.25), int(size[1] * 1.25)),
+    bank = FrameBank.load(opts.data, size=stage.bank_size,
                           crop_bottom=opts.crop_bottom, progress=opts.progress and main_proc)
     writer = None
     log = None
@@ -185,16 +230,15 @@ def train(opts: TrainOptions) -> Path:
         writer = SummaryWriter(str(out / "tb"))
         log = open(out / "log.jsonl", "a")
         if opts.val_every and opts.val_clips:
-            from s3tracker.train.validation import Validator
-
-            validator = Validator(size, opts.val_clips)
+            validator = stage.validator()
         print(f"training {cfg.name} on {bank.num_frames} frames from {len(bank.clips)} videos, "
               f"{world} process(es) on {device}, steps {start}..{opts.steps}")
 
     def save(step: int) -> None:
         meta = {"step": step, "options": {k: v for k, v in asdict(opts).items() if k != "progress"}}
-        save_checkpoint(ckpt_path, cfg, net.state_dict(), extra=_flatten_optimizer(optimizer), meta=meta)
-        save_checkpoint(out / "model.safetensors", cfg, net.state_dict(), meta=meta)
+        save_checkpoint(ckpt_path, cfg, net.state_dict(), kind=stage.kind, extra=_flatten_optimizer(optimizer),
+                        meta=meta)
+        save_checkpoint(out / "model.safetensors", cfg, net.state_dict(), kind=stage.kind, meta=meta)
 
     bad = 0
     amp = device.type == "cuda"
@@ -203,14 +247,13 @@ def train(opts: TrainOptions) -> Path:
     t_last = time.perf_counter()
     try:
         while step < opts.steps:
-            vf_t, vf_k, vb_t, target, valid = (x.to(device, non_blocking=True)
-                                               for x in make_batch(bank, opts, size, step, rank, grid))
+            batch = [x.to(device, non_blocking=True) for x in stage.batch(bank, step, rank)]
             ramp = min(1.0, max(0.0, (step - opts.smooth_start) / max(1, opts.smooth_ramp)))
             for group in optimizer.param_groups:
                 group["lr"] = lr_at(step, opts)
             logging = (step + 1) % opts.log_every == 0 or step + 1 == opts.steps
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                loss, stats, flow = model(vf_t, vf_k, vb_t, target, valid, opts.smooth_weight * ramp, logging)
+                loss, stats, flow = model(*batch, opts.smooth_weight * ramp, logging)
             optimizer.zero_grad(set_to_none=True)
             finite = torch.isfinite(loss.detach()).float()
             if world > 1:   # every rank must take (or skip) the same step
@@ -242,7 +285,7 @@ def train(opts: TrainOptions) -> Path:
                 for k, v in rec.items():
                     if k != "step":
                         writer.add_scalar(f"train/{k}" if not k.startswith("val_") else f"val/{k[4:]}", v, step)
-                if step % (opts.log_every * 10) == 0:
+                if flow is not None and step % (opts.log_every * 10) == 0:
                     from s3tracker.train.curves import flow_image
 
                     writer.add_image("flow", flow_image(flow[0].float().cpu()), step, dataformats="HWC")

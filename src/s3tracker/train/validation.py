@@ -7,10 +7,12 @@ convention (>= 1000).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from s3tracker.data.synthetic import render_clip
 from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
+from s3tracker.model.fine import FineMatcher, FineNet
 from s3tracker.model.network import S3Net
 from s3tracker.tracking.s3 import S3Tracker
 
@@ -37,3 +39,32 @@ class Validator:
         stir = stir_summary(dists)
         return {"val_delta_avg": tap["delta_avg"], "val_average_jaccard": tap["average_jaccard"],
                 "val_stir_delta_avg": stir["delta_avg"], "val_stir_epe": stir["epe"]}
+
+
+class FineValidator:
+    """The fine stage alone, at the evaluation resolution (1280x1024): each visible point of
+    held-out clips is matched from its query frame (frame 0) directly to frames 4, 8, ...,
+    starting from its true position moved by a random coarse error of up to `coarse_error`
+    px per axis. Logs the mean error (px) and the shares within 1 and 2 px."""
+
+    def __init__(self, clips: int, frames: int = 24, coarse_error: float = 8.0):
+        rng = np.random.default_rng(VAL_SEED)
+        self.clips = [render_clip(VAL_SEED + i, frames, 1280, 1024, points=48) for i in range(clips)]
+        self.noise = [rng.uniform(-coarse_error, coarse_error, size=c.tracks.shape) for c in self.clips]
+
+    @torch.no_grad()
+    def __call__(self, net: FineNet) -> dict[str, float]:
+        net.eval()
+        matcher = FineMatcher(net)
+        errors = []
+        for clip, noise in zip(self.clips, self.noise):
+            frames = torch.from_numpy(clip.frames).permute(0, 3, 1, 2).float() / 255.0
+            ref = matcher.reference(frames[:1], torch.from_numpy(clip.queries[:, 1:]).float())
+            for t in range(4, len(frames), 4):
+                vis = torch.from_numpy(clip.visible[t])
+                truth = torch.from_numpy(clip.tracks[t]).float()
+                xy, _, _, _, _ = matcher.match([ref], frames[t:t + 1], truth + torch.from_numpy(noise[t]).float())
+                errors.append((xy - truth).norm(dim=1)[vis])
+        err = torch.cat(errors)
+        return {"val_fine_epe": float(err.mean()), "val_fine_within_1px": float((err <= 1).float().mean()),
+                "val_fine_within_2px": float((err <= 2).float().mean())}

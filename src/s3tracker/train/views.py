@@ -66,3 +66,13 @@ def warp_labels(theta_f: torch.Tensor, theta_b: torch.Tensor, h: int, w: int) ->
     valid = (col >= 0) & (col < w) & (row >= 0) & (row < h)
     target = (row.clamp(0, h - 1) * w + col.clamp(0, w - 1)).long()
     return target, valid
+
+
+def photometric(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """Per-image brightness/contrast/colour jitter of (B, 3, H, W) in [0, 1]."""
+    b = x.shape[0]
+    gain = 1 + 0.2 * (2 * torch.rand(b, 1, 1, 1, generator=g) - 1)
+    colour = 1 + 0.05 * (2 * torch.rand(b, 3, 1, 1, generator=g) - 1)
+    bias = 0.05 * (2 * torch.rand(b, 1, 1, 1, generator=g) - 1)
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    return ((x - mean) * gain * colour + mean + bias).clamp(0, 1)

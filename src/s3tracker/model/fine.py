@@ -1,0 +1,238 @@
+"""The fine stage: dense local features and a local correlation readout, for sub-pixel tracks.
+
+The coarse matcher (`S3Net`, one node per `stride` working pixels) finds where a point went
+to within a node or so. The fine stage places it precisely: a small fully-convolutional
+CNN (no positional encoding, so it cannot match by position, and no down-sampling: one
+feature per sample) is run only on patches around the tracked points, sampled from the
+full-resolution frame with `video width / FineConfig.width` video pixels between samples
+(2 px at 1280 wide for the default width 640: about GMRW's node density).
+
+A point's reference descriptor (`(C,)`, unit length) is the feature at its position in a
+reference frame (its query frame, or the previous frame when chaining). It is correlated
+with the feature map of a patch around the coarse match in the current frame; the readout
+is the soft-argmax of the softmax of those cosine similarities times a learned scale,
+over the whole window: the same readout the local cycle loss trains
+(`s3tracker.train.local_cycle`). `FineMatcher.track` re-centres the window on its answer
+and reads again, which removes most of the bias a window that is off-centre gives.
+
+Units: positions are video pixels (x, y), pixel centres at integers; offsets inside a
+window are samples.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from s3tracker.errors import InputError
+
+KIND = "fine"
+
+
+@dataclass(frozen=True)
+class FineConfig:
+    """channels: widths of the convolutions (dilations 1, 1, 2, 4, 1: a 19-sample receptive
+    field); dim: descriptor width; width: the fine working width (video pixels per sample =
+    video width / width); radius: half-size, in samples, of the search window around a
+    coarse match (the window is (2 radius + 1)^2 samples)."""
+
+    name: str = "fine"
+    channels: tuple[int, int, int, int, int] = (24, 32, 32, 32, 32)
+    dim: int = 32
+    width: int = 640
+    radius: int = 8
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FineConfig":
+        """Parse a checkpoint's config with type and range checks; `InputError` otherwise."""
+        if not isinstance(d, dict) or not isinstance(d.get("name"), str) or set(d) - {f.name for f in fields(cls)}:
+            raise InputError(f"fine checkpoint config has unknown or missing keys: {str(d)[:200]}")
+        d = dict(d)
+
+        def integer(key: str, v, lo: int, hi: int) -> int:
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise InputError(f"fine checkpoint config: {key} must be an integer in [{lo}, {hi}], found {str(v)[:40]!r}")
+            return v
+
+        if "channels" in d:
+            if not isinstance(d["channels"], (list, tuple)) or len(d["channels"]) != 5:
+                raise InputError("fine checkpoint config: channels must be a list of 5 integers")
+            d["channels"] = tuple(integer("channels", v, 1, 512) for v in d["channels"])
+        for key, lo, hi in (("dim", 4, 512), ("width", 32, 8192), ("radius", 1, 64)):
+            if key in d:
+                integer(key, d[key], lo, hi)
+        return cls(**d)
+
+
+_DILATIONS = (1, 1, 2, 4, 1)
+MARGIN = sum(_DILATIONS)
+"""Samples at a patch's border whose features see the zero padding (the receptive field's
+half-width): patches are sampled this much larger than the window they serve."""
+
+_MEAN, _STD = 0.45, 0.25
+
+
+class FineNet(nn.Module):
+    """Patches (B, 3, H, W) float in [0, 1] -> unit descriptors (B, dim, H, W), one per sample."""
+
+    def __init__(self, config: FineConfig | None = None):
+        super().__init__()
+        self.config = config = config or FineConfig()
+        layers, cin = [], 3
+        for c, dil in zip(config.channels, _DILATIONS):
+            layers += [nn.Conv2d(cin, c, 3, 1, dil, dilation=dil), nn.ReLU(inplace=True)]
+            cin = c
+        self.body = nn.Sequential(*layers)
+        self.proj = nn.Conv2d(cin, config.dim, 1)
+        self.log_scale = nn.Parameter(torch.tensor(2.5))     # softmax scale of cosine similarities, e^2.5 = 12
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.normalize(self.proj(self.body((x - _MEAN) / _STD)), dim=1)
+
+    @property
+    def scale(self) -> torch.Tensor:
+        return self.log_scale.exp()
+
+
+def sample_patches(frame: torch.Tensor, centres: torch.Tensor, size: int, step: float) -> torch.Tensor:
+    """frame (1, 3, H, W) float in [0, 1]; centres (n, 2) x/y video pixels; size: S samples
+    per side; step: video pixels between samples -> (n, 3, S, S), bilinear, zeros outside the
+    frame. Sample (S // 2, S // 2) of each patch lies exactly on its centre."""
+    h, w = frame.shape[-2:]
+    n = centres.shape[0]
+    r = (torch.arange(size, dtype=torch.float32, device=frame.device) - size // 2) * step
+    yy, xx = torch.meshgrid(r, r, indexing="ij")
+    pix = centres[:, None, None, :].float() + torch.stack([xx, yy], -1)         # (n, S, S, 2)
+    norm = torch.stack([(2 * pix[..., 0] + 1) / w - 1, (2 * pix[..., 1] + 1) / h - 1], -1)
+    out = F.grid_sample(frame.expand(n, -1, -1, -1), norm, mode="bilinear", padding_mode="zeros",
+                        align_corners=False)
+    return out
+
+
+def window_readout(desc: torch.Tensor, fmap: torch.Tensor, scale: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """desc (n, C) unit; fmap (n, C, S, S) -> (offset (n, 2) x/y samples of the soft-argmax
+    from the window's centre sample, peak (n,) the largest probability in the window)."""
+    n, _, s, _ = fmap.shape
+    prob = (torch.einsum("nc,nchw->nhw", desc, fmap) * scale).flatten(1).softmax(-1)   # (n, S*S)
+    r = torch.arange(s, dtype=prob.dtype, device=prob.device) - s // 2
+    gy, gx = torch.meshgrid(r, r, indexing="ij")
+    grid = torch.stack([gx.flatten(), gy.flatten()], -1)                                # (S*S, 2)
+    return prob @ grid, prob.max(-1).values
+
+
+def sample_descriptors(fmap: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """fmap (n, C, S, S); offset (n, 2) x/y samples from the centre -> (n, C) unit descriptors
+    at those sub-sample positions (bilinear)."""
+    s = fmap.shape[-1]
+    g = (2 * (offset + s // 2) + 1) / s - 1                                             # normalised
+    d = F.grid_sample(fmap, g.view(-1, 1, 1, 2).to(fmap.dtype), mode="bilinear", align_corners=False)
+    return F.normalize(d.view(fmap.shape[0], -1), dim=1)
+
+
+@dataclass
+class Reference:
+    """Points as seen in a reference frame: desc (n, C) their descriptors; fmap (n, C, S, S)
+    the features of a window centred on `centre` (n, 2) px (S = 2 * back_radius + 1, for the
+    backward check); xy (n, 2) px, the points' positions (within a sample of the centre)."""
+
+    desc: torch.Tensor
+    fmap: torch.Tensor
+    centre: torch.Tensor
+    xy: torch.Tensor
+
+    def select(self, idx: torch.Tensor) -> "Reference":
+        return Reference(self.desc[idx], self.fmap[idx], self.centre[idx], self.xy[idx])
+
+    def update(self, idx: torch.Tensor, other: "Reference") -> None:
+        """Overwrite the entries idx (m,) with `other` (m entries), in place."""
+        for name in ("desc", "fmap", "centre", "xy"):
+            getattr(self, name)[idx] = getattr(other, name)
+
+
+class FineMatcher:
+    """Inference with a `FineNet`: references at known positions, matches around guesses.
+
+    `match` compares several references of the same points (e.g. the query frame and the
+    previous frame) on one window around a guess, keeps per point the candidate with the
+    smallest forward-backward error (the first candidate, e.g. the direct match from the
+    query frame, wins ties within `tolerance` samples, so that it is not left for a chain
+    that drifts), then reads once more in a small window re-centred on it."""
+
+    def __init__(self, net: FineNet, back_radius: int = 4, tolerance: float = 1.0):
+        self.net = net.eval()
+        self.radius = net.config.radius
+        self.back_radius = back_radius
+        self.tolerance = tolerance
+
+    def step(self, video_width: int) -> float:
+        """Video pixels between samples."""
+        return video_width / self.net.config.width
+
+    @torch.inference_mode()
+    def features(self, frame: torch.Tensor, centres: torch.Tensor, radius: int) -> torch.Tensor:
+        """frame (1, 3, H, W) in [0, 1]; centres (n, 2) px -> (n, C, 2 radius + 1, 2 radius + 1)
+        features of the windows centred on them."""
+        s = 2 * radius + 1
+        patches = sample_patches(frame, centres, s + 2 * MARGIN, self.step(frame.shape[-1]))
+        return self.net(patches)[..., MARGIN:MARGIN + s, MARGIN:MARGIN + s]
+
+    def reference(self, frame: torch.Tensor, xy: torch.Tensor) -> Reference:
+        """References for points at xy (n, 2) px of `frame` (1, 3, H, W)."""
+        fmap = self.features(frame, xy, self.back_radius)
+        b = self.back_radius
+        return Reference(fmap[:, :, b, b].clone(), fmap, xy.clone(), xy.clone())
+
+    def backward_error(self, desc: torch.Tensor, ref: Reference, step: float) -> torch.Tensor:
+        """How far (n,) px descriptors desc (n, C), matched back into ref's windows, land from
+        ref's points."""
+        off, _ = window_readout(desc, ref.fmap, self.net.scale)
+        return (ref.centre + off * step - ref.xy).norm(dim=1)
+
+    @torch.inference_mode()
+    def match(self, refs: list[Reference], frame: torch.Tensor, guess: torch.Tensor
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, Reference]:
+        """Find the points of `refs` (each n points) in `frame` (1, 3, H, W) near guess (n, 2) px.
+
+        -> (xy (n, 2) px; forward-backward error (n,) px of the chosen candidate: its match
+        tracked back into its reference frame lands that far from the reference position;
+        peak (n,) the readout's peak probability; chosen (n,) long, the index of the reference
+        used; the reference at xy in this frame, to chain from on the next one)."""
+        step = self.step(frame.shape[-1])
+        fmap = self.features(frame, guess, self.radius)
+        xys, fbs, peaks = [], [], []
+        for ref in refs:
+            off, peak = window_readout(ref.desc, fmap, self.net.scale)
+            xys.append(guess + off * step)
+            fbs.append(self.backward_error(sample_descriptors(fmap, off), ref, step))
+            peaks.append(peak)
+        fb = torch.stack(fbs)                                          # (R, n)
+        fb[0] = torch.where(fb[0] <= self.tolerance * step, torch.zeros_like(fb[0]), fb[0])
+        chosen = fb.argmin(0)
+        ar = torch.arange(len(guess))
+        xy = torch.stack(xys)[chosen, ar]
+        desc = torch.stack([r.desc for r in refs])[chosen, ar]
+        fmap = self.features(frame, xy, self.back_radius)                # re-centred, small window
+        off, peak = window_readout(desc, fmap, self.net.scale)
+        new_desc = sample_descriptors(fmap, off)
+        final = xy + off * step
+        ref_fb = torch.stack([self.backward_error(new_desc, r, step) for r in refs])[chosen, ar]
+        return final, ref_fb, peak, chosen, Reference(new_desc, fmap, xy, final)
+
+
+def load_fine(path: str | os.PathLike, device: str | torch.device = "cpu") -> FineNet:
+    """Build the fine network a checkpoint describes and load its weights (eval mode).
+    `InputError` for a missing, corrupt or foreign checkpoint."""
+    from s3tracker.model.checkpoint import load_state_checked, read_checkpoint
+
+    config, state, _, _ = read_checkpoint(path, kind=KIND, config_type=FineConfig)
+    net = FineNet(config)
+    load_state_checked(net, state, str(path))
+    return net.to(device).eval()
