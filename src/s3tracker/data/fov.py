@@ -9,7 +9,7 @@ anonymisation box; points placed on the black drift meaninglessly. A `FieldOfVie
   that no point starts on the rim).
 
 `auto_fov(frame)` finds it in one frame: the largest bright connected region of the
-blurred per-pixel maximum of R, G, B (threshold: half of Otsu's, clamped to [12, 40] of
+median-filtered (1 % of the shorter side) per-pixel maximum of R, G, B (threshold: half of Otsu's, clamped to [12, 40] of
 255), with its dark holes filled unless they are pitch black (a box or a burnt-in mask stays
 out, a dark fold of tissue stays in), eroded by `margin` px (default 3 % of the shorter
 side) for `placement`. `mask_fov(path, ...)` reads a PNG mask instead (nonzero = inside,
@@ -92,8 +92,8 @@ def auto_fov(frame: np.ndarray, margin: int | None = None) -> FieldOfView:
     if m < 0:
         raise InputError(f"field-of-view margin must be >= 0 px, got {m}")
     value = np.ascontiguousarray(frame.max(axis=2))
-    sigma = max(1.0, 0.005 * min(h, w))
-    blurred = cv2.GaussianBlur(value, (0, 0), sigma)
+    k = max(3, int(0.01 * min(h, w)) | 1)              # odd; a median keeps the rim where it is
+    blurred = cv2.medianBlur(value, k)
     otsu, _ = cv2.threshold(blurred, 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
     thr = float(np.clip(0.5 * otsu, 12, 40))
     region = _largest_component(blurred > thr)

@@ -108,7 +108,8 @@ def _strerror(exc: BaseException) -> str:
 def _open_container(source: str, options: dict[str, str], timeout: float):
     """Open a live source with PyAV -> an input container."""
     opts = dict(options)
-    kwargs: dict = {"timeout": (timeout, timeout)}
+    # no 20-frame frame-rate probe before the first frame is handed over (it costs 20 frames of latency)
+    kwargs: dict = {"timeout": (timeout, timeout), "container_options": {"fpsprobesize": "0"}}
     cam = _CAMERA.match(source)
     if source == "-":
         return av.open("pipe:0", options=opts, **kwargs)
@@ -234,7 +235,7 @@ or to damaged data); `end_reason` / `end_message` once iteration has ended.
                 return
             stream = container.streams.video[0]
             stream.thread_type = "SLICE" if self.live else "AUTO"     # frame threads add frames of latency
-            rate = stream.average_rate or stream.guessed_rate
+            rate = stream.average_rate or stream.codec_context.framerate or stream.guessed_rate
             self.fps = float(rate) if rate else None
             self._demux(container, stream)
 
