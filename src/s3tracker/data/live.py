@@ -28,8 +28,12 @@ Two hand-over modes:
   `buffer_frames`, by default about 256 MB of frames). When the buffer is full the reader
   waits: a pipe or a TCP stream is then slowed down, while a camera or a UDP stream loses
   frames upstream, before they reach s3tracker. `backpressure_s` says how long it waited.
-* ``realtime=True``: the reader never waits; only the newest frame is kept, and a frame
-  replaced before it was taken is dropped (counted in `dropped`; its ``t`` is skipped).
+* ``realtime=True``: the reader never waits, and the consumer gets the oldest waiting
+  frame that is at most one frame interval old (1 / fps; 1/30 s when the rate is unknown),
+  or else the newest: older frames are dropped (counted in `dropped`; their ``t`` is
+  skipped). At most `REALTIME_FRAMES` frames wait; the oldest goes when one more arrives.
+  So a tracker that keeps up on average tracks every frame despite jittery arrival, and
+  one that falls behind tracks the newest frames, never a backlog.
 
 ``pace=True`` delivers frames no faster than their timestamps (as ``ffmpeg -re``), which
 replays a file or a piped recording as if it were live.
@@ -64,6 +68,9 @@ DEFAULT_TIMEOUT_S = 10.0
 
 BUFFER_BYTES = 256 * 2**20
 """Memory the lossless buffer may hold by default (bytes of RGB frames)."""
+
+REALTIME_FRAMES = 4
+"""Frames that may wait in realtime mode (the oldest is dropped when one more arrives)."""
 
 MAX_DECODE_ERRORS = 100
 """Consecutive packets that fail to decode after which a stream counts as broken."""
@@ -154,6 +161,7 @@ or to damaged data); `end_reason` / `end_message` once iteration has ended.
         self._buffer_frames = buffer_frames
         self.width = self.height = 0
         self.fps: float | None = None
+        self.stale_s = 1.0 / 30                 # realtime: a waiting frame older than this is skipped
         self.received = self.dropped = self.corrupt_packets = self.decode_errors = self.missing = 0
         self._prev_pts: float | None = None
         self.backpressure_s = 0.0
@@ -290,8 +298,9 @@ or to damaged data); `end_reason` / `end_message` once iteration has ended.
         if self.received == 0:
             self.height, self.width = h, w
             per = max(1, img.nbytes)
-            self._capacity = 1 if self.realtime else (
+            self._capacity = REALTIME_FRAMES if self.realtime else (
                 self._buffer_frames or int(np.clip(BUFFER_BYTES // per, 4, 128)))
+            self.stale_s = 1.0 / self.fps if self.fps else 1.0 / 30
             self._pace0 = (time.perf_counter(), pts_s)
         elif (h, w) != (self.height, self.width):
             self._reader_reason = ("size", f"{self.name}: frame {self.received} is {w}x{h}, earlier frames are "
@@ -306,7 +315,7 @@ or to damaged data); `end_reason` / `end_message` once iteration has ended.
         rec = LiveFrame(self.received, pts_s, img, time.perf_counter(), corrupt)
         with self._cond:
             if self.realtime:
-                if self._queue:
+                if len(self._queue) >= self._capacity:
                     self._queue.popleft()
                     self.dropped += 1
             else:
@@ -368,7 +377,7 @@ or to damaged data); `end_reason` / `end_message` once iteration has ended.
         raise InputError(f"{self.name}: no frame arrived within {self.timeout:g} s")
 
     def next_frame(self, should_stop: Callable[[], bool] | None = None) -> LiveFrame | None:
-        """The next frame (lossless mode) or the newest one (realtime); None when the source
+        """The next frame (lossless mode; realtime: the next one not stale); None when the source
         has ended, stalled (no frame for `timeout` s) or `should_stop()` became true. Waits
         in slices of 50 ms, so signals and stop requests are seen promptly."""
         if self._first is not None:
@@ -377,6 +386,11 @@ or to damaged data); `end_reason` / `end_message` once iteration has ended.
         with self._cond:
             while True:
                 if self._queue:
+                    if self.realtime:           # skip stale frames when a newer one waits
+                        now = time.perf_counter()
+                        while len(self._queue) > 1 and now - self._queue[0].received_s > self.stale_s:
+                            self._queue.popleft()
+                            self.dropped += 1
                     rec = self._queue.popleft()
                     self._cond.notify_all()
                     return rec
@@ -447,8 +461,8 @@ def open_source(source: str | Path, *, realtime: bool = False, pace: bool = Fals
     """Open a camera, stream URL, ``-`` (standard input), video file or frame folder.
 
     Returns a `LiveSource` (iterate it for ``(t, pts_s, frame)``; close it, or use it as a
-    context manager). `realtime`: keep only the newest frame when the consumer falls
-    behind (frames dropped, never queued without bound). `pace`: deliver frames no faster
+    context manager). `realtime`: when the consumer falls behind, skip frames older than
+    one frame interval in favour of newer ones (dropped, never queued without bound). `pace`: deliver frames no faster
     than their timestamps. `timeout`: seconds to wait for the first frame and, later,
     without a frame before the source counts as stalled. `options`: FFmpeg options for
     the input (e.g. ``{"rtsp_transport": "tcp"}``, ``{"video_size": "1280x1024"}``).
