@@ -431,7 +431,7 @@ def test_options_that_do_not_fit_a_recording(clip, tmp_path, capsys):
     assert "--pace" in capsys.readouterr().err
     assert _track(str(clip["mp4"]), out, "--timeout", "3") == 2
     assert main(["track", str(clip["mp4"]), "--grid", "3", "--tracker", "lk"]) == 2       # no output at all
-    assert "--output" in capsys.readouterr().err and not out.exists()
+    assert "required: --output" in capsys.readouterr().err and not out.exists()
 
 
 # --------------------------------------------------------------------------- field of view

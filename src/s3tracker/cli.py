@@ -78,7 +78,8 @@ def cmd_track(args: argparse.Namespace) -> int:
             raise InputError(f"--{flag.replace('_', '-')} applies to live sources (camera:N, /dev/videoN, "
                              "a stream URL, '-') only")
     if not args.output:
-        raise InputError("give --output OUT.npz (or --jsonl PATH for results frame by frame)")
+        raise InputError("the following arguments are required: --output (or --jsonl PATH, - for standard "
+                         "output, for results frame by frame)")
     video = open_video(args.video)
     queries, fov = prepare_queries(args, video.width, video.height, len(video), lambda: next(iter(video)))
     tracker = make_tracker(args.tracker, **_tracker_options(args))

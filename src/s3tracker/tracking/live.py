@@ -237,7 +237,10 @@ class JsonlWriter:
     def __init__(self, path: str):
         self.path = path
         self._stdout = path == "-"
-        self._f = sys.stdout if self._stdout else open(path, "w", encoding="utf-8", buffering=1)
+        try:
+            self._f = sys.stdout if self._stdout else open(path, "w", encoding="utf-8", buffering=1)
+        except OSError as exc:
+            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
     def write(self, r: FrameResult) -> None:
         points = [[round(float(x), 3), round(float(y), 3), bool(v)] for (x, y), v in zip(r.xy, r.visible)]
@@ -437,7 +440,8 @@ def run_track(args: argparse.Namespace, tracker_options: dict) -> int:
 
     live = is_live(args.video)
     if not args.output and not args.jsonl:
-        raise InputError("give --output OUT.npz and/or --jsonl PATH (or - for standard output)")
+        raise InputError("the following arguments are required: --output (or --jsonl PATH, - for standard "
+                         "output, for results frame by frame)")
     if not live:
         if args.realtime and not args.pace:
             raise InputError("--realtime on a recording would skip almost every frame: add --pace to replay "
@@ -459,8 +463,12 @@ def run_track(args: argparse.Namespace, tracker_options: dict) -> int:
         from s3tracker.data.video import open_video
 
         num_frames = len(open_video(args.video))
+    if args.video == "-" and os.isatty(0):
+        raise InputError("standard input is a terminal: pipe a stream into it (e.g. ffmpeg ... -f mpegts - | "
+                         "s3tracker track - ...)")
+    # before the first frame a stop loses nothing: Ctrl-C and SIGTERM keep their usual effect until then
+    source = open_source(args.video, realtime=args.realtime, pace=args.pace, timeout=timeout, options=options)
     with _Signals() as signals:
-        source = open_source(args.video, realtime=args.realtime, pace=args.pace, timeout=timeout, options=options)
         with contextlib.ExitStack() as stack:
             stack.callback(source.close)
             queries, fov = prepare_queries(args, source.width, source.height, num_frames,
