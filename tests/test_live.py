@@ -529,3 +529,18 @@ def test_points_that_leave_the_mask_count_as_hidden(moving_video, tmp_path):
         vis, x = a["visible"], a["tracks"][..., 0]
     assert vis[:, 1].all() and not vis[:, 2].any()
     assert (vis[:, 0] == (x[:, 0] < 59.5)).all() and vis[0, 0] and not vis[-1, 0]
+
+
+def test_live_benchmark_end_to_end(tmp_path):
+    """benchmarks/live.py at a tiny size: a paced TCP replay into the real `--realtime` CLI."""
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "live.py"
+    out = tmp_path / "live.json"
+    proc = subprocess.run([sys.executable, str(script), "--trackers", "lk", "--size", "160x128", "--seconds", "1",
+                           "--clip-frames", "4", "--grid", "3", "--warmup", "2", "--json", str(out)],
+                          capture_output=True, text=True, timeout=120, env=ENV)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "| lk |" in proc.stdout
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["frames_sent"] == 30 and row["points"] == 9 and 0 < row["results"] <= 30
+    assert 0 <= row["drop_rate"] < 1 and row["e2e_latency_ms"]["median"] > 0
+    assert row["e2e_latency_ms"]["p95"] >= row["e2e_latency_ms"]["median"]

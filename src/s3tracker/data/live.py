@@ -143,9 +143,9 @@ class LiveSource:
 
     Attributes once open: `width`, `height` (pixels), `fps` (float, the source's nominal
     rate, or None), `name`; counters `received` (frames decoded), `dropped` (realtime mode:
-    frames replaced before they were taken), `corrupt_packets`, `decode_errors`,
-    `backpressure_s`, `missing` (frames absent from the source's timestamps: lost upstream
-or to damaged data); `end_reason` / `end_message` once iteration has ended.
+    frames skipped as stale), `corrupt_packets`, `decode_errors`, `backpressure_s`,
+    `missing` (frames absent from the source's timestamps: lost upstream or to damaged
+    data); `end_reason` / `end_message` once iteration has ended.
     """
 
     def __init__(self, source: str | Path, *, realtime: bool = False, pace: bool = False,
