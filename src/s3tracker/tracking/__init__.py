@@ -39,10 +39,12 @@ TRACKERS: dict[str, Callable[..., Tracker]] = {
     "zero": ZeroTracker,
     "lk": LKTracker,
     "dis": DISTracker,
-    # the model: full (refinement, visibility, rollback), and the paper's ablations
+    # the model: full (coarse + fine + refinement, visibility, rollback), and ablations:
+    # s3-learned has no classical refinement, s3-coarse is the global matcher alone
     "s3": LazyFactory("s3tracker.tracking.s3", "S3Tracker"),
+    "s3-learned": LazyFactory("s3tracker.tracking.s3", "S3Tracker", refine=False),
     "s3-novis": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False),
-    "s3-coarse": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False, refine=False),
+    "s3-coarse": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False, refine=False, fine=False),
 }
 
 

@@ -54,6 +54,8 @@ from s3tracker.tracking.classical import to_gray
 
 DEFAULT_CHECKPOINT = "s3_small.safetensors"
 DEFAULT_VISIBILITY = "visibility.safetensors"
+DEFAULT_FINE = "fine.safetensors"
+REFERENCES = ("both", "direct", "chain")
 
 
 def _packaged(name: str) -> Path:
@@ -77,17 +79,30 @@ class S3Tracker(Tracker):
                  visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
                  radius: int = 2, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
                  refind_threshold: float = 0.97, refind_every: int = 2, max_refine: float = 0.75,
-                 max_anchors: int = 2, model: S3Net | None = None):
+                 max_anchors: int = 2, model: S3Net | None = None, fine: bool = True,
+                 fine_checkpoint: str | Path | None = None, references: str = "both",
+                 fine_threshold: float = 2.0, fine_net=None):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
         if refind_every < 1 or max_anchors < 0:
             raise InputError("refind_every must be at least 1 and max_anchors at least 0")
+        if references not in REFERENCES:
+            raise InputError(f"references must be one of {', '.join(REFERENCES)}, got {references!r}")
         self.device = torch.device(device)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
         self.visibility, self.refine = visibility, refine
         self.radius, self.cycle_threshold = radius, cycle_threshold
         self.classifier_threshold, self.refind_threshold = classifier_threshold, refind_threshold
         self.max_refine, self.max_anchors, self.refind_every = max_refine, max_anchors, refind_every
+        self.references, self.fine_threshold = references, fine_threshold
+        self.fine = None
+        if fine:
+            from s3tracker.model.fine import FineMatcher, load_fine
+
+            if fine_net is not None:
+                self.fine = FineMatcher(fine_net)
+            elif fine_checkpoint is not None or _packaged(DEFAULT_FINE).is_file():
+                self.fine = FineMatcher(load_fine(fine_checkpoint or _packaged(DEFAULT_FINE), self.device))
         self.classifier = None
         if visibility:
             path = visibility_checkpoint or _packaged(DEFAULT_VISIBILITY)
@@ -139,6 +154,9 @@ class S3Session(OnlineSession):
         self.anchors: dict[int, tuple[torch.Tensor, np.ndarray]] = {}   # frame -> (encoding, grey)
         self.ref: torch.Tensor | None = None            # (N, 3, P, P) patches at the query frames
         self.image: torch.Tensor | None = None          # (1, 3, h, w) current frame at working size, [0, 1]
+        self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1] (fine stage)
+        self.qref = None                                # fine references at the query frames (N points)
+        self.cref = None                                # fine references at the last visible frame (N points)
 
     # ---- per-frame pieces ------------------------------------------------------------
     @torch.inference_mode()
@@ -149,6 +167,8 @@ class S3Session(OnlineSession):
             small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
             x = torch.from_numpy(small).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
             self.image = x
+            if self.tk.fine is not None:
+                self.frame = torch.from_numpy(frame).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
         with self.timer("encoder"):
             return self.tk.model.encode(x)
 
@@ -174,23 +194,47 @@ class S3Session(OnlineSession):
         ok = (status.reshape(-1) == 1) & np.isfinite(p1).all(1) & (np.linalg.norm(p1 - coarse, axis=1) <= limit)
         return np.where(ok[:, None], p1, coarse).astype(np.float32)
 
+    def _fine(self, idx: np.ndarray, guess: np.ndarray, chained: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The fine stage for points idx around guesses (n, 2) px -> (positions (n, 2), forward-
+        backward error (n,) px). Candidates: the direct match from each point's query frame
+        and (when `chained`) the match from its last visible frame; the per-point choice is
+        the fine matcher's. Chained, the references of points found visible move on to this
+        frame (in `_advance`), from `self.new_ref`."""
+        t = torch.from_numpy(idx).to(self.tk.device)
+        refs = []
+        if self.tk.references in ("both", "direct") or not chained:
+            refs.append(self.qref.select(t))
+        if chained and self.tk.references in ("both", "chain"):
+            refs.append(self.cref.select(t))
+        with self.timer("fine"):
+            xy, fb, _, _, self.new_ref = self.tk.fine.match(refs, self.frame, torch.from_numpy(guess).to(self.tk.device))
+        return xy.cpu().numpy().astype(np.float32), fb.cpu().numpy()
+
     def _match(self, g0: torch.Tensor, g1: torch.Tensor, gray0: np.ndarray, gray1: np.ndarray,
-               start: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Track points idx from `start` (n, 2) in frame 0 of a pair to frame 1 -> (positions
-        (n, 2), consistent (n,) bool, probability (n,) float). Consistent: inside the frame
-        and (with visibility on) the reverse track returns within `cycle_threshold` working-
+               start: np.ndarray, idx: np.ndarray, chained: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Track points idx from `start` (n, 2) in frame 0 of a pair (the previous frame when
+        `chained`, else an anchor) to frame 1 -> (positions (n, 2), consistent (n,) bool,
+        probability (n,) float). Consistent: inside the frame and (with visibility on) the
+        fine stage's forward-backward error is at most `fine_threshold` samples, or, without
+        a fine stage, the reverse coarse track returns within `cycle_threshold` working-
         resolution pixels of `start`. Probability: the classifier's that the point is visible
         at its new position (1 without a classifier or with visibility off)."""
         with self.timer("matching"):
             coarse = start + self.tk.flow_at(g0, g1, start, self.width, self.height)
+        fb = None
+        if self.tk.fine is not None and len(idx):
+            coarse, fb = self._fine(idx, coarse, chained)
         new = self._refine(gray0, gray1, start, coarse)
         ok = inside(new, self.width, self.height)
         prob = np.ones(len(new), np.float32)
         if not self.tk.visibility:
             return new, ok, prob
         with self.timer("visibility"):
-            back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
-            ok &= np.linalg.norm(back - start, axis=1) * self._work_scale() <= self.tk.cycle_threshold
+            if fb is not None:
+                ok &= fb <= self.tk.fine_threshold * self.tk.fine.step(self.width)
+            else:
+                back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
+                ok &= np.linalg.norm(back - start, axis=1) * self._work_scale() <= self.tk.cycle_threshold
             if self.tk.classifier is not None and len(idx):
                 prob = self._classify(idx, new)
         return new, ok, prob
@@ -219,6 +263,18 @@ class S3Session(OnlineSession):
 
     def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
         self.anchor_t[joining] = -1
+        if self.tk.fine is not None:
+            from s3tracker.model.fine import Reference
+
+            at = torch.from_numpy(np.flatnonzero(joining)).to(self.tk.device)
+            ref = self.tk.fine.reference(self.frame, torch.from_numpy(self.xy[joining]).to(self.tk.device))
+            if self.qref is None:
+                n = len(self.queries)
+                empty = lambda x: x.new_zeros((n,) + tuple(x.shape[1:]))
+                self.qref = Reference(*(empty(getattr(ref, k)) for k in ("desc", "fmap", "centre", "xy")))
+                self.cref = Reference(*(empty(getattr(ref, k)) for k in ("desc", "fmap", "centre", "xy")))
+            self.qref.update(at, ref)
+            self.cref.update(at, ref)
         if self.tk.classifier is not None:
             patches = self._patches(self.xy[joining])
             if self.ref is None:
@@ -238,6 +294,9 @@ class S3Session(OnlineSession):
         # visible again at refind_threshold (here on its chained track, below from its anchor)
         visible = ok & (prob >= np.where(was_visible, self.tk.classifier_threshold, self.tk.refind_threshold))
         self.xy[idx], self.visible[idx] = new, visible
+        if self.tk.fine is not None and len(idx):
+            keep = torch.from_numpy(np.flatnonzero(visible)).to(self.tk.device)
+            self.cref.update(torch.from_numpy(idx).to(self.tk.device)[keep], self.new_ref.select(keep))
         if self.tk.visibility:
             lost = was_visible & ~visible
             if lost.any():
@@ -250,9 +309,12 @@ class S3Session(OnlineSession):
             enc, a_gray = self.anchors[a]
             with self.timer("rollback transformer"):
                 g_a, g_c = self.tk.model.pair(enc, cur)
-            a_new, a_ok, a_prob = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[hid], hid)
+            a_new, a_ok, a_prob = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
             sure = a_ok & (a_prob >= self.tk.refind_threshold)
             self.xy[hid[sure]], self.visible[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], True, -1
+            if self.tk.fine is not None and sure.any():
+                keep = torch.from_numpy(np.flatnonzero(sure)).to(self.tk.device)
+                self.cref.update(torch.from_numpy(hid).to(self.tk.device)[keep], self.new_ref.select(keep))
         self._prune_anchors()
         self.prev, self.prev_gray = cur, gray
 

@@ -1,0 +1,125 @@
+"""The fine stage: shapes, the readout, the local cycle loss, sub-pixel matching, training resume."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from conftest import texture
+from s3tracker.model.checkpoint import read_checkpoint
+from s3tracker.model.fine import (FineConfig, FineMatcher, FineNet, sample_descriptors, sample_patches,
+                                  window_readout)
+from s3tracker.tracking.s3 import DEFAULT_FINE, _packaged
+from s3tracker.train.local_cycle import local_cycle_loss, local_logits, local_views, valid_nodes
+from s3tracker.train.trainer import TrainOptions, train
+
+
+def test_shapes_and_unit_descriptors():
+    net = FineNet(FineConfig(channels=(8, 8, 8, 8, 8), dim=16))
+    f = net(torch.rand(3, 3, 30, 34))
+    assert f.shape == (3, 16, 30, 34)
+    assert torch.allclose(f.norm(dim=1), torch.ones(3, 30, 34), atol=1e-5)
+    assert sample_descriptors(f, torch.zeros(3, 2)).shape == (3, 16)
+
+
+def test_patches_are_centred_on_their_points():
+    frame = torch.zeros(1, 3, 40, 50)
+    frame[0, :, 17, 23] = 1.0
+    p = sample_patches(frame, torch.tensor([[23.0, 17.0], [23.5, 17.0]]), 7, 1.0)
+    assert p.shape == (2, 3, 7, 7)
+    assert p[0, 0, 3, 3] == 1.0 and p[0, 0].sum() == 1.0
+    assert torch.isclose(p[1, 0, 3, 3], torch.tensor(0.5)) and torch.isclose(p[1, 0, 3, 2], torch.tensor(0.5))
+
+
+def test_readout_finds_a_peak_and_its_subsample_balance():
+    fmap = torch.zeros(1, 2, 9, 9)
+    fmap[0, 1] = -1.0
+    fmap[0, :, 6, 2] = torch.tensor([1.0, 0.0])   # the match, at x offset -2, y offset +2
+    desc = torch.tensor([[1.0, 0.0]])
+    off, peak = window_readout(desc, fmap, torch.tensor(50.0))
+    assert torch.allclose(off, torch.tensor([[-2.0, 2.0]]), atol=1e-3) and peak > 0.99
+    fmap[0, :, 6, 3] = torch.tensor([1.0, 0.0])   # two equal neighbours: halfway
+    off, _ = window_readout(desc, fmap, torch.tensor(50.0))
+    assert torch.allclose(off, torch.tensor([[-1.5, 2.0]]), atol=1e-3)
+
+
+def test_local_logits_match_a_direct_computation():
+    g = torch.Generator().manual_seed(0)
+    f0, f1 = torch.randn(2, 4, 9, 11, generator=g), torch.randn(2, 4, 9, 11, generator=g)
+    r = 2
+    out = local_logits(f0, f1, r)
+    pad = F.pad(f1, (r,) * 4)
+    for k, (dy, dx) in enumerate([(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]):
+        ref = (f0 * pad[:, :, r + dy:r + dy + 9, r + dx:r + dx + 11]).sum(1)
+        assert torch.allclose(out[:, k], ref, atol=1e-5), (dy, dx)
+    box = local_logits(f0, f1, r, (2, 7, 3, 9))
+    assert torch.allclose(box, out[..., 2:7, 3:9], atol=1e-5)
+
+
+def test_local_cycle_loss_rewards_the_true_walk():
+    """Codes that identify content: the walk that follows the known shifts comes home."""
+    g = torch.Generator().manual_seed(1)
+    codes = F.normalize(torch.randn(1, 16, 40, 40, generator=g), dim=1)
+    f_t = codes[..., 5:35, 5:35]
+    f_k = codes[..., 7:37, 4:34]          # content moved by (+1, -2) samples (x, y)
+    b_t = codes[..., 5:35, 6:36]          # the backward view: content moved by (-1, 0)
+    s = 30
+    ys, xs = torch.meshgrid(torch.arange(s).float(), torch.arange(s).float(), indexing="ij")
+    tau = torch.stack([xs - 1, ys])[None]
+    valid = valid_nodes(tau, 3) | True
+    valid[..., :4, :] = valid[..., -4:, :] = valid[..., :, :4] = valid[..., :, -4:] = False
+    ce, readout, acc = local_cycle_loss(f_t, f_k, b_t, tau, valid, 3, torch.tensor(40.0))
+    assert ce < 0.05 and readout < 0.05 and acc > 0.99
+    wrong = tau.clone()
+    wrong[:, 0] += 1                      # a target one sample off
+    ce_w, readout_w, acc_w = local_cycle_loss(f_t, f_k, b_t, wrong, valid, 3, torch.tensor(40.0))
+    assert ce_w > 5 and readout_w > 0.4 and acc_w < 0.01
+
+
+def test_views_and_targets_agree():
+    """tau is where each node of the forward view lies in the backward view."""
+    img = torch.from_numpy(texture(200, 240, seed=3)).permute(2, 0, 1)[None].float() / 255
+    vf_t, _, vb_t, tau = local_views(img.expand(2, -1, -1, -1), img.expand(2, -1, -1, -1), 48,
+                                     torch.Generator().manual_seed(0))
+    norm = torch.stack([(2 * tau[:, 0] + 1) / 48 - 1, (2 * tau[:, 1] + 1) / 48 - 1], -1)
+    back = F.grid_sample(vb_t, norm, align_corners=False)
+    valid = valid_nodes(tau, 3)
+    assert valid.any()
+    err = (back - vf_t).abs().mean(1)[valid].mean()
+    assert err < 0.25 * (vb_t - vf_t).abs().mean(1)[valid].mean()
+
+
+@pytest.mark.skipif(not _packaged(DEFAULT_FINE).is_file(), reason="no packaged fine checkpoint")
+def test_shipped_fine_stage_recovers_a_subpixel_shift():
+    from s3tracker.model.fine import load_fine
+
+    matcher = FineMatcher(load_fine(_packaged(DEFAULT_FINE)))
+    img = texture(300, 400, seed=7)
+    shift = 0.37
+    moved = cv2.warpAffine(img, np.float32([[1, 0, shift], [0, 1, 0.0]]), (400, 300), flags=cv2.INTER_CUBIC)
+    to = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float() / 255
+    step = matcher.step(400)
+    xs, ys = np.meshgrid(np.linspace(100, 300, 5), np.linspace(90, 210, 4))
+    pts = torch.from_numpy(np.stack([xs.ravel(), ys.ravel()], 1)).float()
+    ref = matcher.reference(to(img), pts)
+    guess = pts + torch.tensor([shift, 0.0]) + torch.tensor([1.5, -1.0]) * step
+    xy, fb, _, _, _ = matcher.match([ref], to(moved), guess)
+    err = (xy - pts - torch.tensor([shift, 0.0])).norm(dim=1)
+    assert float(err.median()) < 0.1 and fb.median() < 0.5
+
+
+def test_fine_training_resumes_step_for_step(moving_video, tmp_path):
+    def opts(out, steps, **kw):
+        return TrainOptions(data=[str(moving_video)], out=str(out), stage="fine", steps=steps, batch_size=2,
+                            size=(80, 96), view=40, warmup=2, checkpoint_every=2, log_every=1, val_every=0,
+                            progress=False, device="cpu", **kw)
+
+    train(opts(tmp_path / "full", 4))
+    train(opts(tmp_path / "split", 2))
+    train(opts(tmp_path / "split", 4, resume=True))
+    _, a, _, meta_a = read_checkpoint(tmp_path / "full" / "checkpoint.safetensors", kind="fine", config_type=FineConfig)
+    _, b, _, meta_b = read_checkpoint(tmp_path / "split" / "checkpoint.safetensors", kind="fine", config_type=FineConfig)
+    assert meta_a["step"] == meta_b["step"] == 4
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert '"loss_readout"' in (tmp_path / "full" / "log.jsonl").read_text()
