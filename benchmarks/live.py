@@ -121,7 +121,7 @@ def run_one(chunks: list[bytes], args: argparse.Namespace, tracker: str) -> dict
     t = np.array([r["t"] for _, r in arrivals])
     e2e = np.array([(at - sent[r["t"]]) * 1000 for at, r in arrivals])
     own = np.array([r["latency_ms"] for _, r in arrivals])
-    keep = slice(args.warmup, None)
+    keep = slice(args.warmup if len(t) > args.warmup else 0, None)     # too few results: keep them all
     stream_s = len(chunks) / args.fps
     return {
         "tracker": tracker, "points": len(arrivals[0][1]["points"]), "frames_sent": len(chunks),
@@ -129,6 +129,7 @@ def run_one(chunks: list[bytes], args: argparse.Namespace, tracker: str) -> dict
         "drop_rate": float(1 - len(t) / (t[-1] + 1)),
         "e2e_latency_ms": {"median": float(np.median(e2e[keep])), "p95": float(np.percentile(e2e[keep], 95))},
         "s3tracker_latency_ms": {"median": float(np.median(own[keep])), "p95": float(np.percentile(own[keep], 95))},
+        "timed_results": len(e2e[keep]),
         "summary": err.strip().splitlines()[-1] if err.strip() else "",
     }
 

@@ -512,6 +512,19 @@ def test_grid_starts_on_tissue_and_stays_visible_only_there(how, tmp_path):
     assert not (visible & ~tol[yt, xt]).any()                               # visible only on tissue
 
 
+def test_fov_auto_on_a_live_stream(tmp_path):
+    video, inside = _masked_clip(tmp_path / "m.mp4")
+    data, starts = mpegts(video)
+    server = TcpServer(frame_chunks(data, starts))
+    jl = tmp_path / "m.jsonl"
+    assert main(["track", server.url, "--grid", "8", "--tracker", "lk", "--fov", "auto", "--jsonl", str(jl),
+                 "--timeout", "10"]) == 0
+    lines = _jsonl(jl)
+    first = np.array([p[:2] for p in lines[0]["points"]])
+    assert len(lines) == 12 and 40 <= len(first) <= 90
+    assert inside[np.round(first[:, 1]).astype(int), np.round(first[:, 0]).astype(int)].all()
+
+
 def test_points_that_leave_the_mask_count_as_hidden(moving_video, tmp_path):
     """The texture moves 1.5 px/frame to the right; the mask is x < 60."""
     mask = np.zeros((H, W), np.uint8)
