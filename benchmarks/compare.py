@@ -1,12 +1,15 @@
 """Compare trackers on a generated evaluation set: the README's results table.
 
-    .venv/bin/python benchmarks/compare.py      # zero, lk, dis, s3-coarse, s3-novis, s3 at 1280x1024
+    .venv/bin/python benchmarks/compare.py      # zero, lk, dis, s3-coarse, s3-learned, s3-novis, s3 at 1280x1024
+    .venv/bin/python benchmarks/compare.py --ablation   # s3 with one part changed per row
 
 Generates the evaluation set if it is not there yet (`s3tracker make-data data/eval
 --clips 8 --frames 48 --size 1280x1024 --seed 1000`: evaluation seeds are >= 1000, never
 used for training), runs `s3tracker evaluate` for each tracker, prints a Markdown table
 (STIR delta_avg and EPE, TAP-Vid delta_avg, AJ and OA, ms/frame median and P95), and
-draws STIR accuracy against threshold to docs/stir_accuracy.png.
+draws STIR accuracy against threshold to docs/stir_accuracy.png. `--ablation` runs the
+rows of `ABLATION` instead (s3 with one part switched: references, fine stage, refinement)
+and prints STIR delta_avg, AJ, OA and ms/frame for each.
 """
 
 from __future__ import annotations
@@ -20,6 +23,25 @@ import torch
 from s3tracker.data.synthetic import make_dataset
 from s3tracker.eval.evaluate import evaluate
 from s3tracker.eval.metrics import STIR_THRESHOLDS
+
+
+ABLATION: list[tuple[str, str, dict]] = [
+    ("s3 (default: both references, fine on, refinement on)", "s3", {}),
+    ("chained only", "s3", {"references": "chain"}),
+    ("direct only", "s3", {"references": "direct"}),
+    ("fine stage off", "s3", {"fine": False}),
+    ("refinement off (s3-learned)", "s3", {"refine": False}),
+    ("fine off, refinement off", "s3", {"fine": False, "refine": False}),
+]
+
+
+def ablation_table(results: list[dict]) -> str:
+    rows = ["| setting | STIR δavg | AJ | OA | ms/frame median |", "|---|---|---|---|---|"]
+    for label, r in results:
+        t = r["tapvid"] or {}
+        rows.append(f"| {label} | {r['stir']['delta_avg']:.3f} | {t.get('average_jaccard', float('nan')):.3f} "
+                    f"| {t.get('occlusion_accuracy', float('nan')):.3f} | {r['latency_ms']['median']:.1f} |")
+    return "\n".join(rows)
 
 
 def table(results: list[dict]) -> str:
@@ -61,7 +83,8 @@ def plot(results: list[dict], path: Path) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default="data/eval")
-    p.add_argument("--trackers", nargs="+", default=["zero", "lk", "dis", "s3-coarse", "s3-novis", "s3"])
+    p.add_argument("--trackers", nargs="+", default=["zero", "lk", "dis", "s3-coarse", "s3-learned", "s3-novis", "s3"])
+    p.add_argument("--ablation", action="store_true", help="run the ablation rows instead of --trackers")
     p.add_argument("--out", default="outputs/compare", help="per-tracker JSON results")
     p.add_argument("--plot", default="docs/stir_accuracy.png")
     p.add_argument("--clips", type=int, default=8)
@@ -74,6 +97,12 @@ def main() -> None:
         make_dataset(data, clips=args.clips, frames=args.frames, width=w, height=h, seed=1000)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.ablation:
+        done = [(label, evaluate(data, name, out / f"ablation_{i}.json", tracker_options=opts))
+                for i, (label, name, opts) in enumerate(ABLATION)]
+        print(ablation_table(done))
+        (out / "ablation.md").write_text(ablation_table(done) + "\n")
+        return
     results = [evaluate(data, name, out / f"{name}.json") for name in args.trackers]
     print(f"\n{len(results[0:1]) and results[0]['n_clips']} clips under {data}; CPU: {platform.processor() or platform.machine()}, "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads\n")

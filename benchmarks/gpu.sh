@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One prepared GPU check for s3tracker: GPU facts, streaming latency on CUDA (fp32 and
-# --half, with the section profile), memory over 1,000 frames, training throughput.
+# --half, with the section profile), memory over 1,000 frames, training throughput (coarse
+# model, and the fine stage's local-cycle training: $OUT/fine_run/log.jsonl has sec_per_step).
 # It runs in under 8 minutes (a time budget, GPU_SH_BUDGET seconds, default 450, is
 # shared by the stages; a stage that fails or times out is recorded and the next one runs).
 #
@@ -211,6 +212,10 @@ stage latency_fp32 200 "${LAT[@]}" $PROFILE --json "$OUT/latency_fp32.json"
 stage latency_half 120 "${LAT[@]}" --half --trackers s3 lk $PROFILE --json "$OUT/latency_half.json"
 stage train_speed 120 "$PY" benchmarks/train_speed.py --config base --device cuda --batch-size 8 --steps 20
 stage memory 150 "${LAT[@]}" --memory --memory-frames "$MEMORY_FRAMES" --json "$OUT/memory.json"
+# the fine stage's local-cycle training on the GPU: throughput (and a resumable run to carry back)
+stage fine_data 60 "$PY" -m s3tracker make-data "$WORK/fine_data" --clips 2 --frames 24 --size 640x512 --seed 0
+stage train_fine 150 "$PY" -m s3tracker train --stage fine --data "$WORK/fine_data" --out "$OUT/fine_run" \
+  --steps 400 --batch-size 32 --gap 3 --val-every 0 --device cuda
 
 {
   echo

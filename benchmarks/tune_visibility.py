@@ -1,6 +1,7 @@
-"""How the s3 tracker's visibility defaults were chosen: a sweep on validation clips.
+"""How the s3 tracker's defaults were chosen: sweeps on validation clips.
 
     .venv/bin/python benchmarks/tune_visibility.py                 # 6 clips, seeds 900-905, 1280x1024
+    .venv/bin/python benchmarks/tune_visibility.py --sweep fine    # the fine stage's settings
     .venv/bin/python benchmarks/tune_visibility.py --clips 2 --size 320x256 --frames 12
 
 Clips are rendered in memory with `render_clip` from the validation seeds (900..), never
@@ -8,7 +9,8 @@ from the evaluation seeds (>= 1000) that the README's table uses. Each row runs 
 clip set through one tracker setting and prints TAP-Vid occlusion accuracy (OA), average
 Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a Markdown table. The
 rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alone, no
-rollback (`max_anchors=0`), and the thresholds on either side of the defaults.
+rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
+fine`: the fine stage's forward-backward threshold, its references, and refinement on/off.
 """
 
 from __future__ import annotations
@@ -41,6 +43,18 @@ SETTINGS: list[tuple[str, str, dict]] = [
     ("4 anchors", "s3", {"max_anchors": 4}),
 ]
 
+FINE_SETTINGS: list[tuple[str, str, dict]] = [
+    ("lk", "lk", {}),
+    ("s3 (defaults)", "s3", {}),
+    ("s3-learned (no refinement)", "s3-learned", {}),
+    ("fine FB 1 sample", "s3", {"fine_threshold": 1.0}),
+    ("fine FB 4 samples", "s3", {"fine_threshold": 4.0}),
+    ("fine FB 8 samples", "s3", {"fine_threshold": 8.0}),
+    ("learned, FB 4 samples", "s3-learned", {"fine_threshold": 4.0}),
+    ("learned, chained only", "s3-learned", {"references": "chain"}),
+    ("learned, direct only", "s3-learned", {"references": "direct"}),
+]
+
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -48,13 +62,14 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=48, help="frames per clip (48)")
     p.add_argument("--points", type=int, default=64, help="query points per clip (64)")
     p.add_argument("--size", type=parse_size, default=(1280, 1024), metavar="WxH", help="frame size (1280x1024)")
+    p.add_argument("--sweep", choices=["visibility", "fine"], default="visibility")
     args = p.parse_args()
     w, h = args.size
     clips = [render_clip(900 + i, args.frames, w, h, points=args.points) for i in range(args.clips)]
     print(f"{args.clips} validation clips (seeds 900-{899 + args.clips}), {args.frames} frames at {w}x{h}, "
           f"{args.points} points each; torch {torch.__version__}, {torch.get_num_threads()} threads\n")
     print("| setting | OA | AJ | TAP-Vid δavg | STIR δavg | s |\n|---|---|---|---|---|---|")
-    for label, name, options in SETTINGS:
+    for label, name, options in (SETTINGS if args.sweep == "visibility" else FINE_SETTINGS):
         options = dict(options)
         use_classifier = options.pop("classifier", True)
         tracker = make_tracker(name, **options)

@@ -164,10 +164,12 @@ class FineMatcher:
     previous frame) on one window around a guess, keeps per point the candidate with the
     smallest forward-backward error (the first candidate, e.g. the direct match from the
     query frame, wins ties within `tolerance` samples, so that it is not left for a chain
-    that drifts), then reads once more in a small window re-centred on it."""
+    that drifts), then (with `recentre`) reads once more in a small window re-centred on it,
+    which costs a second, smaller CNN pass and removes the bias of an off-centre window."""
 
-    def __init__(self, net: FineNet, back_radius: int = 4, tolerance: float = 1.0):
+    def __init__(self, net: FineNet, back_radius: int = 4, tolerance: float = 1.0, recentre: bool = True):
         self.net = net.eval()
+        self.recentre = recentre
         self.radius = net.config.radius
         self.back_radius = back_radius
         self.tolerance = tolerance
@@ -219,12 +221,31 @@ class FineMatcher:
         ar = torch.arange(len(guess))
         xy = torch.stack(xys)[chosen, ar]
         desc = torch.stack([r.desc for r in refs])[chosen, ar]
-        fmap = self.features(frame, xy, self.back_radius)                # re-centred, small window
-        off, peak = window_readout(desc, fmap, self.net.scale)
+        if self.recentre:                                                # read again, window centred on xy
+            centre = xy
+            fmap = self.features(frame, centre, self.back_radius)
+            off, peak = window_readout(desc, fmap, self.net.scale)
+        else:                                                            # the window of the first read, cut
+            shift = torch.stack(xys)[chosen, ar] - guess                  # around the nearest sample
+            cell = torch.round(shift / step).clamp(-self.radius + self.back_radius, self.radius - self.back_radius)
+            centre = guess + cell * step
+            fmap = _crop(fmap, cell.long() + self.radius, self.back_radius)
+            off = (xy - centre) / step
+            peak = torch.stack(peaks)[chosen, ar]
         new_desc = sample_descriptors(fmap, off)
-        final = xy + off * step
+        final = centre + off * step
         ref_fb = torch.stack([self.backward_error(new_desc, r, step) for r in refs])[chosen, ar]
-        return final, ref_fb, peak, chosen, Reference(new_desc, fmap, xy, final)
+        return final, ref_fb, peak, chosen, Reference(new_desc, fmap, centre, final)
+
+
+def _crop(fmap: torch.Tensor, at: torch.Tensor, radius: int) -> torch.Tensor:
+    """fmap (n, C, S, S), at (n, 2) x/y sample indices -> (n, C, 2 radius + 1, 2 radius + 1)
+    windows of each map centred on its `at`."""
+    r = torch.arange(-radius, radius + 1, device=fmap.device)
+    ys = (at[:, 1, None] + r)[:, None, :, None].expand(-1, fmap.shape[1], -1, fmap.shape[-1])
+    rows = fmap.gather(2, ys)                                                  # (n, C, k, S)
+    xs = (at[:, 0, None] + r)[:, None, None, :].expand(-1, fmap.shape[1], rows.shape[2], -1)
+    return rows.gather(3, xs)
 
 
 def load_fine(path: str | os.PathLike, device: str | torch.device = "cpu") -> FineNet:

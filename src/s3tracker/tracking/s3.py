@@ -77,11 +77,11 @@ class S3Tracker(Tracker):
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
                  visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
-                 radius: int = 2, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
+                 radius: int = 1, logit_scale: float = 0.25, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
                  refind_threshold: float = 0.97, refind_every: int = 2, max_refine: float = 0.75,
                  max_anchors: int = 2, model: S3Net | None = None, fine: bool = True,
                  fine_checkpoint: str | Path | None = None, references: str = "both",
-                 fine_threshold: float = 2.0, fine_net=None):
+                 fine_threshold: float = 2.0, recentre: bool = True, fine_net=None):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
         if refind_every < 1 or max_anchors < 0:
@@ -91,7 +91,7 @@ class S3Tracker(Tracker):
         self.device = torch.device(device)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
         self.visibility, self.refine = visibility, refine
-        self.radius, self.cycle_threshold = radius, cycle_threshold
+        self.radius, self.logit_scale, self.cycle_threshold = radius, logit_scale, cycle_threshold
         self.classifier_threshold, self.refind_threshold = classifier_threshold, refind_threshold
         self.max_refine, self.max_anchors, self.refind_every = max_refine, max_anchors, refind_every
         self.references, self.fine_threshold = references, fine_threshold
@@ -99,10 +99,10 @@ class S3Tracker(Tracker):
         if fine:
             from s3tracker.model.fine import FineMatcher, load_fine
 
+            if fine_net is None and (fine_checkpoint is not None or _packaged(DEFAULT_FINE).is_file()):
+                fine_net = load_fine(fine_checkpoint or _packaged(DEFAULT_FINE), self.device)
             if fine_net is not None:
-                self.fine = FineMatcher(fine_net)
-            elif fine_checkpoint is not None or _packaged(DEFAULT_FINE).is_file():
-                self.fine = FineMatcher(load_fine(fine_checkpoint or _packaged(DEFAULT_FINE), self.device))
+                self.fine = FineMatcher(fine_net, recentre=recentre)
         self.classifier = None
         if visibility:
             path = visibility_checkpoint or _packaged(DEFAULT_VISIBILITY)
@@ -123,8 +123,11 @@ class S3Tracker(Tracker):
     def flow_at(self, g0: torch.Tensor, g1: torch.Tensor, xy: np.ndarray, width: int, height: int) -> np.ndarray:
         """Displacement (n, 2) float32 pixels of points xy (n, 2) (pixels of a width x height
         frame) from the pair features g0 -> g1 (1, d, h, w): the random-walk flow of the four
-        nodes around each point (windowed soft-argmax of their rows), bilinearly interpolated,
-        so only 4n rows of the transition matrix are computed."""
+        nodes around each point (soft-argmax of their rows, logits times `logit_scale`, in a
+        window of `radius` nodes around the argmax), bilinearly interpolated, so only 4n rows
+        of the transition matrix are computed. The trained rows are nearly one-hot, so at
+        scale 1 the read-out keeps 9% of sub-node motion; radius 1 and scale 0.25 keep 55%
+        (the validation sweep in docs/diagnosis.md)."""
         _, d, h, w = g0.shape
         gx = np.clip((xy[:, 0] + 0.5) * w / width - 0.5, 0, w - 1)      # feature-grid coordinates
         gy = np.clip((xy[:, 1] + 0.5) * h / height - 0.5, 0, h - 1)
@@ -135,7 +138,7 @@ class S3Tracker(Tracker):
         nodes = np.concatenate([(y0 + dy) * w + (x0 + dx) for dx, dy in corners])          # (4n,)
         weights = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])  # (4, n)
         rows = g0.flatten(2)[0, :, torch.from_numpy(nodes).to(g0.device)].T                 # (4n, d)
-        target = windowed_soft_argmax(affinity_logits(rows[None], g1), h, w, self.radius)[0]
+        target = windowed_soft_argmax(affinity_logits(rows[None], g1) * self.logit_scale, h, w, self.radius)[0]
         node_xy = torch.from_numpy(np.stack([nodes % w, nodes // w], 1)).to(target)
         flow = (target - node_xy).float().cpu().numpy().reshape(4, -1, 2)                   # grid units
         disp = (flow * weights[:, :, None]).sum(0)
