@@ -68,6 +68,15 @@ def plot_log(log_path: Path, png_path: Path, panels: list[Panel]) -> Path | None
     return Path(png_path)
 
 
-def plot_curves(log_path: Path, png_path: Path) -> Path | None:
-    """The main trainer's curves: loss terms, cycle accuracy, validation accuracy."""
-    return plot_log(log_path, png_path, CRW_PANELS)
+FINE_PANELS: list[Panel] = [
+    ("loss (fine stage)", [("loss", "total"), ("loss_cycle", "local cycle CE"), ("loss_readout", "read-out")], True),
+    ("cycle accuracy (train, < 0.5 samples)", [("cycle_acc", "cycle accuracy")], False),
+    ("validation: learned fine stage alone, 1280x1024",
+     [("val_fine_within_1px", "share within 1 px"), ("val_fine_within_2px", "share within 2 px"),
+      ("val_stir_delta_avg", "s3-learned tracker, STIR $\\delta_{avg}$")], False),
+]
+
+
+def plot_curves(log_path: Path, png_path: Path, stage: str = "coarse") -> Path | None:
+    """A trainer's curves: loss terms, cycle accuracy, validation accuracy (panels per stage)."""
+    return plot_log(log_path, png_path, FINE_PANELS if stage == "fine" else CRW_PANELS)

@@ -305,7 +305,7 @@ def train(opts: TrainOptions) -> Path:
             log.close()
             from s3tracker.train.curves import plot_curves
 
-            plot_curves(out / "log.jsonl", out / "training_curves.png")
+            plot_curves(out / "log.jsonl", out / "training_curves.png", opts.stage)
         if world > 1 and dist.is_initialized():
             dist.destroy_process_group()
     return out / "model.safetensors"

@@ -42,10 +42,13 @@ class Validator:
 
 
 class FineValidator:
-    """The fine stage alone, at the evaluation resolution (1280x1024): each visible point of
-    held-out clips is matched from its query frame (frame 0) directly to frames 4, 8, ...,
-    starting from its true position moved by a random coarse error of up to `coarse_error`
-    px per axis. Logs the mean error (px) and the shares within 1 and 2 px."""
+    """The fine stage at the evaluation resolution (1280x1024), on held-out clips.
+
+    Alone: each visible point is matched from its query frame (frame 0) directly to frames
+    4, 8, ..., starting from its true position moved by a random coarse error of up to
+    `coarse_error` px per axis; logs the mean error (px) and the shares within 1 and 2 px.
+    In the tracker: the learned-only tracker (the packaged coarse model and this fine stage,
+    no refinement, no visibility) through each clip; logs the STIR delta_avg of its end points."""
 
     def __init__(self, clips: int, frames: int = 24, coarse_error: float = 8.0):
         rng = np.random.default_rng(VAL_SEED)
@@ -66,5 +69,11 @@ class FineValidator:
                 xy, _, _, _, _ = matcher.match([ref], frames[t:t + 1], truth + torch.from_numpy(noise[t]).float())
                 errors.append((xy - truth).norm(dim=1)[vis])
         err = torch.cat(errors)
+        tracker = S3Tracker(device=str(next(net.parameters()).device), visibility=False, refine=False, fine_net=net)
+        dists = []
+        for clip in self.clips:
+            res = tracker.track(clip.frames, clip.queries)
+            dists.append(stir_clip_distances(res.tracks[-1], clip.tracks[-1][clip.visible[-1]], width=1280))
         return {"val_fine_epe": float(err.mean()), "val_fine_within_1px": float((err <= 1).float().mean()),
-                "val_fine_within_2px": float((err <= 2).float().mean())}
+                "val_fine_within_2px": float((err <= 2).float().mean()),
+                "val_stir_delta_avg": stir_summary(dists)["delta_avg"]}
