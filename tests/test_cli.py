@@ -1,8 +1,10 @@
 """The command line: track, evaluate, make-data, and bad input (one line, exit 2, no output)."""
 
+import ast
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -94,6 +96,39 @@ def test_evaluate_zero_equals_the_control(tmp_path):
 
 
 def test_help_on_every_subcommand():
-    for sub in ("track", "evaluate", "make-data", "train"):
+    for sub in ("track", "evaluate", "make-data", "train", "train-visibility"):
         proc = _run(sub, "--help")
         assert proc.returncode == 0 and "usage" in proc.stdout
+
+
+def _modules_after(code: str) -> set[str]:
+    """The modules a fresh interpreter has loaded after running `code`."""
+    proc = subprocess.run([sys.executable, "-c", code + "\nimport sys; print('\\nmodules:', *sorted(sys.modules))"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return set(proc.stdout.rsplit("\nmodules:", 1)[1].split())
+
+
+def test_help_and_lk_tracking_do_not_import_torch(moving_video, tmp_path):
+    loaded = _modules_after("from s3tracker.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass")
+    assert "s3tracker.cli" in loaded and "torch" not in loaded
+    out = tmp_path / "t.npz"
+    loaded = _modules_after(f"from s3tracker.cli import main\nassert main(['track', {str(moving_video)!r}, '--grid', "
+                            f"'2', '--tracker', 'lk', '--output', {str(out)!r}]) == 0")
+    assert out.is_file() and "s3tracker.tracking.classical" in loaded and "torch" not in loaded
+
+
+def test_no_module_below_the_cli_imports_it():
+    """The package is a pure API under a thin CLI: only `__main__` imports `s3tracker.cli`."""
+    import s3tracker
+
+    package = Path(s3tracker.__file__).parent
+    offenders = []
+    for path in package.rglob("*.py"):
+        if path.name == "__main__.py" or path == package / "cli.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            offenders += [f"{path.relative_to(package)}: {n}" for n in names if n.startswith("s3tracker.cli")]
+    assert not offenders, offenders

@@ -1,6 +1,5 @@
 """The visibility classifier: patches, synthetic occluder labels, the net, its trainer and CLI."""
 
-import argparse
 import json
 
 import numpy as np
@@ -14,7 +13,8 @@ from s3tracker.model.config import get_config
 from s3tracker.model.visibility import VisibilityConfig, VisibilityNet, extract_patches, load_visibility
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.occlusions import KINDS, OcclusionMix, make_visibility_batch
-from s3tracker.train.visibility import VisibilityOptions, add_cli, binary_scores, train_visibility
+from s3tracker.cli import build_parser
+from s3tracker.train.visibility import VisibilityOptions, binary_scores, train_visibility
 
 P = 16
 
@@ -147,8 +147,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
 
 
 def test_cli_turns_bad_inputs_into_input_errors(tmp_path, moving_video):
-    parser = argparse.ArgumentParser()
-    add_cli(parser.add_subparsers(dest="command"))
+    parser = build_parser()
     base = ["train-visibility", "--out", str(tmp_path / "r"), "--val-every", "0", "--size", "80x64",
             "--patch-size", "16", "--batch-size", "4", "--threads", "1"]
     for extra, message in ((["--data", str(tmp_path / "none.mp4")], "no such training data"),

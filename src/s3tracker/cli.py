@@ -1,4 +1,7 @@
-"""The `s3tracker` command line: track, evaluate, make-data, train."""
+"""The `s3tracker` command line: track, evaluate, make-data, train, train-visibility.
+
+Every subcommand and its parsing live here; each command imports what it runs only when
+it runs, so `s3tracker --help` and `s3tracker track --tracker lk` never load torch."""
 
 from __future__ import annotations
 
@@ -8,6 +11,7 @@ import sys
 import warnings
 
 from s3tracker.errors import InputError
+from s3tracker.train.options import VAL_SEED, VisibilityOptions
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -140,6 +144,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train_visibility(args: argparse.Namespace) -> int:
+    from s3tracker.train.visibility import train_visibility
+
+    opts = VisibilityOptions(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                             patch_size=args.patch_size, size=(args.size[1], args.size[0]),
+                             crop_bottom=args.crop_bottom, seed=args.seed, checkpoint_every=args.checkpoint_every,
+                             val_every=args.val_every, val_clips=args.val_clips, threads=args.threads,
+                             resume=args.resume)
+    path = train_visibility(opts)
+    print(f"weights: {path}")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """Usage errors end like every bad input: one line on stderr, exit status 2."""
 
@@ -227,9 +244,26 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--device", choices=["cpu", "cuda"])
     r.set_defaults(func=cmd_train)
 
-    from s3tracker.train.visibility import add_cli as add_train_visibility
-
-    add_train_visibility(sub)
+    d = VisibilityOptions(data=[], out="")
+    v = sub.add_parser("train-visibility",
+                       help="train the visibility classifier on unlabelled video (synthetic occluders)")
+    v.add_argument("--data", nargs="+", required=True, help="videos, frame folders, STIR or SurgT folders")
+    v.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
+    v.add_argument("--steps", type=int, default=d.steps)
+    v.add_argument("--batch-size", type=int, default=d.batch_size)
+    v.add_argument("--lr", type=float, default=d.lr)
+    v.add_argument("--patch-size", type=int, default=d.patch_size, help="patch side P, px (multiple of 8)")
+    v.add_argument("--size", type=parse_size, default=(d.size[1], d.size[0]),
+                   help=f"WxH working size frames are resized to (default {d.size[1]}x{d.size[0]})")
+    v.add_argument("--crop-bottom", type=int, default=0, help="rows to drop at the bottom (a status bar)")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    v.add_argument("--val-every", type=int, default=d.val_every, help="validate every N steps (0: never)")
+    v.add_argument("--val-clips", type=int, default=d.val_clips,
+                   help=f"held-out synthetic clips for validation (seeds {VAL_SEED}..)")
+    v.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    v.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
+    v.set_defaults(func=cmd_train_visibility)
     return p
 
 

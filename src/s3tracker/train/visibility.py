@@ -1,4 +1,4 @@
-"""`s3tracker train-visibility`: train the visibility classifier on unlabelled video.
+"""Training of the visibility classifier on unlabelled video (`s3tracker train-visibility`).
 
 Labels come by construction (`s3tracker.train.occlusions`): synthetic occluders pasted
 onto patches of unlabelled frames. Validation uses held-out synthetic clips rendered with
@@ -15,11 +15,10 @@ repeats an uninterrupted one.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import cv2
@@ -28,65 +27,17 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from s3tracker.cli import parse_size
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_state_checked, read_checkpoint, save_checkpoint
 from s3tracker.model.visibility import KIND, VisibilityConfig, VisibilityNet, extract_patches
 from s3tracker.train.curves import Panel, plot_log
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.occlusions import OcclusionMix, make_visibility_batch
+from s3tracker.train.options import MAX_VAL_CLIPS, VAL_SEED, VisibilityOptions
+
+__all__ = ["MAX_VAL_CLIPS", "VAL_SEED", "VisibilityOptions", "VisibilityValidator", "binary_scores", "lr_at",
+           "plot_visibility_curves", "train_visibility"]
 from s3tracker.train.trainer import _flatten_optimizer, _restore_optimizer, warmup_cosine
-
-VAL_SEED = 950          # validation clips: 950..999 (training data < 950, evaluation >= 1000)
-MAX_VAL_CLIPS = 1000 - VAL_SEED
-
-
-@dataclass
-class VisibilityOptions:
-    """size: (H, W) working size frames are resized to (patches at scale 1 of it)."""
-
-    data: list[str]
-    out: str
-    steps: int = 3000
-    batch_size: int = 64
-    lr: float = 2e-3
-    weight_decay: float = 1e-4
-    warmup: int = 100
-    grad_clip: float = 5.0
-    patch_size: int = 32
-    size: tuple[int, int] = (256, 320)
-    crop_bottom: int = 0
-    seed: int = 0
-    checkpoint_every: int = 200
-    log_every: int = 20
-    val_every: int = 500
-    val_clips: int = 10
-    val_frames: int = 24
-    threads: int | None = None
-    resume: bool = False
-    progress: bool = True
-
-    def check(self) -> None:
-        """`InputError` for options that cannot make a run."""
-        if self.steps < 1:
-            raise InputError("--steps must be at least 1")
-        if self.batch_size < 2:
-            raise InputError("--batch-size must be at least 2 (batch norm)")
-        if self.patch_size < 8 or self.patch_size % 8:
-            raise InputError("--patch-size must be a positive multiple of 8")
-        if len(self.size) != 2 or min(self.size) < 2 * self.patch_size:
-            raise InputError(f"--size must be at least twice the patch size ({2 * self.patch_size} px) each way")
-        if not 0 <= self.val_clips <= MAX_VAL_CLIPS:
-            raise InputError(f"--val-clips must be between 0 and {MAX_VAL_CLIPS} (seeds {VAL_SEED}..999)")
-        if self.val_frames < 2:
-            raise InputError("--val-frames must be at least 2")
-        if self.lr <= 0 or self.checkpoint_every < 1 or self.log_every < 1 or self.val_every < 0:
-            raise InputError("--lr and --checkpoint-every must be positive, --val-every non-negative")
-        if self.crop_bottom < 0:
-            raise InputError("--crop-bottom must be non-negative")
-        if self.threads is not None and self.threads < 1:
-            raise InputError("--threads must be at least 1")
-
 
 def lr_at(step: int, opts: VisibilityOptions) -> float:
     """Linear warm-up, then cosine decay to 2% of the peak."""
@@ -266,38 +217,3 @@ def _train(opts: VisibilityOptions) -> Path:
         log.close()
         plot_visibility_curves(out / "log.jsonl", out / "training_curves.png")
     return weights_path
-
-
-def cmd_train_visibility(args: argparse.Namespace) -> int:
-    opts = VisibilityOptions(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                             patch_size=args.patch_size, size=(args.size[1], args.size[0]), crop_bottom=args.crop_bottom, seed=args.seed,
-                             checkpoint_every=args.checkpoint_every, val_every=args.val_every,
-                             val_clips=args.val_clips, threads=args.threads, resume=args.resume)
-    path = train_visibility(opts)
-    print(f"weights: {path}")
-    return 0
-
-
-def add_cli(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Register `train-visibility` on the `s3tracker` subcommand parsers."""
-    d = VisibilityOptions(data=[], out="")
-    v = subparsers.add_parser("train-visibility",
-                              help="train the visibility classifier on unlabelled video (synthetic occluders)")
-    v.add_argument("--data", nargs="+", required=True, help="videos, frame folders, STIR or SurgT folders")
-    v.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
-    v.add_argument("--steps", type=int, default=d.steps)
-    v.add_argument("--batch-size", type=int, default=d.batch_size)
-    v.add_argument("--lr", type=float, default=d.lr)
-    v.add_argument("--patch-size", type=int, default=d.patch_size, help="patch side P, px (multiple of 8)")
-    v.add_argument("--size", type=parse_size, default=(d.size[1], d.size[0]),
-                   help=f"WxH working size frames are resized to (default {d.size[1]}x{d.size[0]})")
-    v.add_argument("--crop-bottom", type=int, default=0, help="rows to drop at the bottom (a status bar)")
-    v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
-    v.add_argument("--val-every", type=int, default=d.val_every, help="validate every N steps (0: never)")
-    v.add_argument("--val-clips", type=int, default=d.val_clips,
-                   help=f"held-out synthetic clips for validation (seeds {VAL_SEED}..)")
-    v.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
-    v.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
-    v.set_defaults(func=cmd_train_visibility)
-    return v
