@@ -1,9 +1,9 @@
-"""`s3tracker train`: the training loop, checkpoints, logs, resume and DDP.
+"""`s3tracker train`: the coarse and fine stages, resume and DDP, through `train.run.fit`.
 
-Run directory RUN/: `checkpoint.safetensors` (weights, optimiser moments, step; written
-atomically every `checkpoint_every` steps and on Ctrl-C), `model.safetensors` (weights
-only, the file `s3tracker track --checkpoint` takes), `log.jsonl` (one JSON line per
-logged step), `tb/` (TensorBoard) and `training_curves.png`.
+Run directory RUN/ (`s3tracker.train.run`): `checkpoint.safetensors` (weights, optimiser
+moments, step; written atomically every `checkpoint_every` steps and on Ctrl-C),
+`model.safetensors` (weights only, the file `s3tracker track --checkpoint` takes),
+`log.jsonl` (one JSON line per logged step), `tb/` (TensorBoard) and `training_curves.png`.
 
 Randomness is derived from (seed, rank, step) at every step, so a resumed run repeats an
 uninterrupted one step for step, and DDP ranks draw different batches.
@@ -11,10 +11,8 @@ uninterrupted one step for step, and DDP ranks draw different batches.
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -22,17 +20,16 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
-from tqdm import tqdm
 
 from s3tracker.errors import InputError
-from s3tracker.model.checkpoint import load_state_checked, read_checkpoint, save_checkpoint
 from s3tracker.model.config import get_config
 from s3tracker.model.network import S3Net
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.objective import CycleObjective
+from s3tracker.train.run import MAX_BAD_STEPS, Loop, RunFolder, RunLog, fit, make_optimizer, warmup_cosine
 from s3tracker.train.views import apply_view, photometric, random_views, warp_labels
 
-MAX_BAD_STEPS = 5
+__all__ = ["MAX_BAD_STEPS", "Stage", "TrainOptions", "build_stage", "lr_at", "make_batch", "train", "warmup_cosine"]
 
 
 @dataclass
@@ -64,14 +61,20 @@ class TrainOptions:
     progress: bool = True
     extra: dict = field(default_factory=dict)
 
-
-def warmup_cosine(step: int, peak: float, warmup: int, steps: int, floor: float) -> float:
-    """Learning rate at `step`: linear warm-up to `peak` over `warmup` steps, then cosine
-    decay to `floor` x peak at `steps`."""
-    if step < warmup:
-        return peak * (step + 1) / warmup
-    frac = (step - warmup) / max(1, steps - warmup)
-    return peak * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, frac))))
+    def check(self) -> None:
+        """`InputError` for options that cannot make a run (the CLI's option types refuse the
+        same values first)."""
+        for name in ("steps", "batch_size", "gap", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise InputError(f"--{name.replace('_', '-')} must be at least 1")
+        for name in ("val_every", "val_clips", "crop_bottom", "seed", "warmup"):
+            if getattr(self, name) < 0:
+                raise InputError(f"--{name.replace('_', '-')} must be non-negative")
+        for name in ("lr", "grad_clip"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise InputError(f"--{name.replace('_', '-')} must be a positive finite number")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise InputError("--weight-decay must be a non-negative finite number")
 
 
 def lr_at(step: int, opts: TrainOptions) -> float:
@@ -152,25 +155,6 @@ def build_stage(opts: TrainOptions) -> Stage:
                  lambda bank, step, rank: make_batch(bank, opts, size, step, rank, grid), validator)
 
 
-def _flatten_optimizer(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    out = {}
-    for i, state in opt.state_dict()["state"].items():
-        for k, v in state.items():
-            out[f"optim.{i}.{k}"] = v if torch.is_tensor(v) else torch.tensor(v)
-    return out
-
-
-def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:
-    sd = opt.state_dict()
-    state: dict[int, dict] = {}
-    for name, v in tensors.items():
-        if name.startswith("optim."):
-            _, i, k = name.split(".", 2)
-            state.setdefault(int(i), {})[k] = v
-    sd["state"] = state
-    opt.load_state_dict(sd)
-
-
 def _setup_distributed(device: str) -> tuple[int, int, torch.device]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -189,123 +173,80 @@ def _setup_distributed(device: str) -> tuple[int, int, torch.device]:
 
 def train(opts: TrainOptions) -> Path:
     """Train (or resume) a model; returns the path of the weights-only file."""
+    opts.check()
     rank, world, device = _setup_distributed(opts.device)
     main_proc = rank == 0
     torch.manual_seed(opts.seed)
     stage = build_stage(opts)
     cfg, net = stage.config, stage.net
-    out = Path(opts.out)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt_path = out / "checkpoint.safetensors"
-    if main_proc:   # temporaries left by a run killed while saving (atomic_output's names)
-        for pattern in (".checkpoint.*.safetensors", ".model.*.safetensors", ".training_curves.*.png"):
-            for stale in out.glob(pattern):
-                stale.unlink(missing_ok=True)
+    run = RunFolder(opts.out, "model.safetensors", main=main_proc)
 
     objective = stage.objective.to(device)
     if device.type == "cuda":
         objective = objective.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
+    optimizer = make_optimizer(net, opts.lr, opts.weight_decay)
     start = 0
-    if opts.resume and ckpt_path.is_file():
-        saved_cfg, state, extra, meta = read_checkpoint(ckpt_path, kind=stage.kind, config_type=type(cfg))
-        if saved_cfg != cfg or meta["options"].get("size") != (list(opts.size) if opts.size else None):
-            raise InputError(f"{ckpt_path} was trained with config {saved_cfg.name} {meta['options'].get('size')}; "
-                             f"this run asks for {cfg.name} {opts.size}")
-        load_state_checked(net, state, str(ckpt_path))
-        _restore_optimizer(optimizer, {k: v.to(device) for k, v in extra.items()})
-        start = int(meta["step"])
-    elif opts.resume and main_proc:
-        print(f"no checkpoint in {out}; starting from step 0")
+    if opts.resume:
+        def same_run(saved_cfg, meta: dict) -> None:
+            if saved_cfg != cfg or meta["options"].get("size") != (list(opts.size) if opts.size else None):
+                raise InputError(f"{run.checkpoint} was trained with config {saved_cfg.name} "
+                                 f"{meta['options'].get('size')}; this run asks for {cfg.name} {opts.size}")
+
+        start = run.resume(net, optimizer, stage.kind, type(cfg), same_run, device)
     model = DistributedDataParallel(objective) if world > 1 else objective
 
     bank = FrameBank.load(opts.data, size=stage.bank_size,
                           crop_bottom=opts.crop_bottom, progress=opts.progress and main_proc)
-    writer = None
     log = None
-    validator = None
+    validate = None
     if main_proc:
-        from torch.utils.tensorboard import SummaryWriter
+        from s3tracker.train.curves import plot_curves
 
-        writer = SummaryWriter(str(out / "tb"))
-        log = open(out / "log.jsonl", "a")
+        log = RunLog(run.out, lambda log_path, png: plot_curves(log_path, png, opts.stage))
         if opts.val_every and opts.val_clips:
             validator = stage.validator()
+
+            def validate() -> dict:
+                scores = validator(net)
+                net.train()
+                return scores
         print(f"training {cfg.name} on {bank.num_frames} frames from {len(bank.clips)} videos, "
               f"{world} process(es) on {device}, steps {start}..{opts.steps}")
 
-    def save(step: int) -> None:
-        meta = {"step": step, "options": {k: v for k, v in asdict(opts).items() if k != "progress"}}
-        save_checkpoint(ckpt_path, cfg, net.state_dict(), kind=stage.kind, extra=_flatten_optimizer(optimizer),
-                        meta=meta)
-        save_checkpoint(out / "model.safetensors", cfg, net.state_dict(), kind=stage.kind, meta=meta)
-
-    bad = 0
     amp = device.type == "cuda"
-    bar = tqdm(total=opts.steps, initial=start, disable=not (opts.progress and main_proc), desc="train", unit="step")
-    step = start
-    t_last = time.perf_counter()
+    options = {k: v for k, v in asdict(opts).items() if k != "progress"}
+
+    def forward(step: int, logging: bool):
+        batch = [x.to(device, non_blocking=True) for x in stage.batch(bank, step, rank)]
+        ramp = min(1.0, max(0.0, (step - opts.smooth_start) / max(1, opts.smooth_ramp)))
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+            loss, stats, flow = model(*batch, opts.smooth_weight * ramp, logging)
+        return loss, (stats, flow)
+
+    def metrics(loss: torch.Tensor, aux, logged: bool) -> dict:
+        stats, _ = aux
+        return {"loss": float(loss.detach()), **{k: float(v) for k, v in stats.items()}} if logged else {}
+
+    def flow_picture(rec: dict, aux) -> None:
+        flow = aux[1]
+        if flow is not None and rec["step"] % (opts.log_every * 10) == 0:
+            from s3tracker.train.curves import flow_image
+
+            log.writer.add_image("flow", flow_image(flow[0].float().cpu()), rec["step"], dataformats="HWC")
+
+    def all_finite(flag: torch.Tensor) -> torch.Tensor:
+        if world > 1:   # every rank must take (or skip) the same step
+            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+        return flag
+
+    loop = Loop(steps=opts.steps, lr_at=lambda step: lr_at(step, opts), grad_clip=opts.grad_clip, forward=forward,
+                metrics=metrics, log_every=opts.log_every, checkpoint_every=opts.checkpoint_every,
+                save=lambda step: run.save(step, cfg, net, stage.kind, optimizer, options), log=log,
+                validate=validate, val_every=opts.val_every, on_record=flow_picture, all_finite=all_finite,
+                main=main_proc, progress=opts.progress, desc="train", postfix={"loss": "loss", "cyc": "cycle_acc"})
     try:
-        while step < opts.steps:
-            batch = [x.to(device, non_blocking=True) for x in stage.batch(bank, step, rank)]
-            ramp = min(1.0, max(0.0, (step - opts.smooth_start) / max(1, opts.smooth_ramp)))
-            for group in optimizer.param_groups:
-                group["lr"] = lr_at(step, opts)
-            logging = (step + 1) % opts.log_every == 0 or step + 1 == opts.steps
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                loss, stats, flow = model(*batch, opts.smooth_weight * ramp, logging)
-            optimizer.zero_grad(set_to_none=True)
-            finite = torch.isfinite(loss.detach()).float()
-            if world > 1:   # every rank must take (or skip) the same step
-                dist.all_reduce(finite, op=dist.ReduceOp.MIN)
-            if not bool(finite):
-                bad += 1
-                if main_proc:
-                    tqdm.write(f"step {step}: non-finite loss, step skipped ({bad} in a row)")
-                if bad >= MAX_BAD_STEPS:
-                    raise InputError(f"training stopped: {bad} non-finite losses in a row at step {step}")
-                step += 1
-                continue
-            bad = 0
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
-            optimizer.step()
-            step += 1
-            bar.update(1)
-            if main_proc and logging:
-                now = time.perf_counter()
-                rec = {"step": step, "loss": float(loss.detach()), **{k: float(v) for k, v in stats.items()},
-                       "lr": lr_at(step - 1, opts), "grad_norm": float(grad_norm),
-                       "sec_per_step": (now - t_last) / opts.log_every}
-                t_last = now
-                bar.set_postfix(loss=f"{rec['loss']:.3f}", cyc=f"{rec['cycle_acc']:.3f}")
-                if validator is not None and (step % opts.val_every == 0 or step == opts.steps):
-                    rec.update(validator(net))
-                    net.train()
-                for k, v in rec.items():
-                    if k != "step":
-                        writer.add_scalar(f"train/{k}" if not k.startswith("val_") else f"val/{k[4:]}", v, step)
-                if flow is not None and step % (opts.log_every * 10) == 0:
-                    from s3tracker.train.curves import flow_image
-
-                    writer.add_image("flow", flow_image(flow[0].float().cpu()), step, dataformats="HWC")
-                log.write(json.dumps(rec) + "\n")
-                log.flush()
-            if main_proc and (step % opts.checkpoint_every == 0 or step == opts.steps):
-                save(step)
-    except KeyboardInterrupt:
-        if main_proc:
-            save(step)
-            print(f"\ninterrupted at step {step}; checkpoint saved, continue with --resume")
-        raise
+        fit(loop, net, optimizer, start)
     finally:
-        bar.close()
-        if main_proc:
-            writer.close()
-            log.close()
-            from s3tracker.train.curves import plot_curves
-
-            plot_curves(out / "log.jsonl", out / "training_curves.png", opts.stage)
         if world > 1 and dist.is_initialized():
             dist.destroy_process_group()
-    return out / "model.safetensors"
+    return run.weights

@@ -6,18 +6,15 @@ exact ground truth (seeds VAL_SEED.. VAL_SEED + 9 by default, never the evaluati
 >= 1000): each ground-truth point at each frame t >= 1 is classified from its frame-0 patch
 and the patch at its true position, and scored against the exact visibility.
 
-Run directory RUN/: `checkpoint.safetensors` (weights, optimiser moments, step; atomic,
-every `checkpoint_every` steps, at the end and on Ctrl-C), `visibility.safetensors`
-(weights only, what the tracker loads), `log.jsonl`, `tb/` (TensorBoard) and
-`training_curves.png`. Each step's batch is drawn from (seed, step) only, so a resumed run
-repeats an uninterrupted one.
+Run directory RUN/ and fault rules as for every trainer (`s3tracker.train.run`):
+`checkpoint.safetensors`, `visibility.safetensors` (weights only, what the tracker loads),
+`log.jsonl`, `tb/` and `training_curves.png`. Each step's batch is drawn from (seed, step)
+only, so a resumed run repeats an uninterrupted one.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -28,16 +25,16 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from s3tracker.errors import InputError
-from s3tracker.model.checkpoint import load_state_checked, read_checkpoint, save_checkpoint
 from s3tracker.model.visibility import KIND, VisibilityConfig, VisibilityNet, extract_patches
 from s3tracker.train.curves import Panel, plot_log
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.occlusions import OcclusionMix, make_visibility_batch
 from s3tracker.train.options import MAX_VAL_CLIPS, VAL_SEED, VisibilityOptions
+from s3tracker.train.run import Loop, RunFolder, RunLog, fit, make_optimizer, warmup_cosine
 
 __all__ = ["MAX_VAL_CLIPS", "VAL_SEED", "VisibilityOptions", "VisibilityValidator", "binary_scores", "lr_at",
            "plot_visibility_curves", "train_visibility"]
-from s3tracker.train.trainer import _flatten_optimizer, _restore_optimizer, warmup_cosine
+
 
 def lr_at(step: int, opts: VisibilityOptions) -> float:
     """Linear warm-up, then cosine decay to 2% of the peak."""
@@ -127,93 +124,60 @@ def train_visibility(opts: VisibilityOptions) -> Path:
 
 def _train(opts: VisibilityOptions) -> Path:
     cfg = VisibilityConfig(patch_size=opts.patch_size, image_size=tuple(int(v) for v in opts.size))
-    out = Path(opts.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create run folder {out}: {exc.strerror or exc}") from None
-    ckpt_path, weights_path = out / "checkpoint.safetensors", out / "visibility.safetensors"
+    run = RunFolder(opts.out, "visibility.safetensors")
 
     torch.manual_seed(opts.seed)
     net = VisibilityNet(cfg)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
+    optimizer = make_optimizer(net, opts.lr, opts.weight_decay)
     start = 0
-    if opts.resume and ckpt_path.is_file():
-        saved, state, extra, meta = read_checkpoint(ckpt_path, kind=KIND, config_type=VisibilityConfig)
-        if saved != cfg:
-            raise InputError(f"{ckpt_path} was trained with patch {saved.patch_size} at {saved.image_size}; "
-                             f"this run asks for patch {cfg.patch_size} at {cfg.image_size}")
-        load_state_checked(net, state, str(ckpt_path))
-        _restore_optimizer(optimizer, extra)
-        start = int(meta["step"])
-    elif opts.resume:
-        print(f"no checkpoint in {out}; starting from step 0")
+    if opts.resume:
+        def same_run(saved: VisibilityConfig, meta: dict) -> None:
+            if saved != cfg:
+                raise InputError(f"{run.checkpoint} was trained with patch {saved.patch_size} at {saved.image_size}; "
+                                 f"this run asks for patch {cfg.patch_size} at {cfg.image_size}")
+
+        start = run.resume(net, optimizer, KIND, VisibilityConfig, same_run)
 
     bank = FrameBank.load(opts.data, size=cfg.image_size, crop_bottom=opts.crop_bottom, progress=opts.progress)
     validator = None
     if opts.val_every and opts.val_clips:
         validator = VisibilityValidator(cfg.image_size, opts.val_clips, opts.val_frames, progress=opts.progress)
-    from torch.utils.tensorboard import SummaryWriter
-
-    writer = SummaryWriter(str(out / "tb"))
-    log = open(out / "log.jsonl", "a")
+    log = RunLog(run.out, plot_visibility_curves)
     print(f"training the visibility classifier on {bank.num_frames} frames from {len(bank.clips)} videos, "
           f"steps {start}..{opts.steps}, {torch.get_num_threads()} thread(s)")
     mix = OcclusionMix()
+    options = {k: v for k, v in asdict(opts).items() if k != "progress"}
+    sums = {"loss": 0.0, "correct": 0.0, "n": 0}
 
-    def save(step: int) -> None:
-        meta = {"step": step, "options": {k: v for k, v in asdict(opts).items() if k != "progress"}}
-        save_checkpoint(ckpt_path, cfg, net.state_dict(), kind=KIND, extra=_flatten_optimizer(optimizer), meta=meta)
-        save_checkpoint(weights_path, cfg, net.state_dict(), kind=KIND, meta=meta)
+    def forward(step: int, logging: bool):
+        batch = make_visibility_batch(bank, opts.batch_size, cfg.patch_size, np.random.default_rng([opts.seed, step]),
+                                      mix)
+        logits = net(batch.ref, batch.cur)
+        return F.binary_cross_entropy_with_logits(logits, batch.label), (logits.detach(), batch.label)
 
-    bar = tqdm(total=opts.steps, initial=start, disable=not opts.progress, desc="train-visibility", unit="step")
-    step = start
+    def metrics(loss: torch.Tensor, aux, logged: bool) -> dict:
+        """Loss and accuracy over the samples of every step since the last record."""
+        logits, label = aux
+        sums["loss"] += float(loss.detach()) * len(logits)
+        sums["correct"] += float(((logits > 0) == (label > 0.5)).sum())
+        sums["n"] += len(logits)
+        if not logged:
+            return {}
+        rec = {"loss": sums["loss"] / sums["n"], "accuracy": sums["correct"] / sums["n"]}
+        sums.update(loss=0.0, correct=0.0, n=0)
+        return rec
+
+    def report(rec: dict, aux) -> None:
+        if "val_accuracy" in rec:
+            tqdm.write(f"step {rec['step']}: val_accuracy {rec['val_accuracy']:.4f}, "
+                       f"balanced {rec['val_balanced_accuracy']:.4f}")
+
+    loop = Loop(steps=opts.steps, lr_at=lambda step: lr_at(step, opts), grad_clip=opts.grad_clip, forward=forward,
+                metrics=metrics, log_every=opts.log_every, checkpoint_every=opts.checkpoint_every,
+                save=lambda step: run.save(step, cfg, net, KIND, optimizer, options), log=log,
+                validate=None if validator is None else lambda: validator(net), val_every=opts.val_every,
+                on_record=report, progress=opts.progress, desc="train-visibility",
+                postfix={"loss": "loss", "acc": "accuracy"})
     net.train()
-    t_last, sums = time.perf_counter(), {"loss": 0.0, "correct": 0.0, "n": 0}
-    try:
-        while step < opts.steps:
-            rng = np.random.default_rng([opts.seed, step])
-            batch = make_visibility_batch(bank, opts.batch_size, cfg.patch_size, rng, mix)
-            for group in optimizer.param_groups:
-                group["lr"] = lr_at(step, opts)
-            logits = net(batch.ref, batch.cur)
-            loss = F.binary_cross_entropy_with_logits(logits, batch.label)
-            if not torch.isfinite(loss):
-                raise InputError(f"training stopped: non-finite loss at step {step}")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
-            optimizer.step()
-            step += 1
-            bar.update(1)
-            sums["loss"] += float(loss.detach()) * len(logits)
-            sums["correct"] += float(((logits.detach() > 0) == (batch.label > 0.5)).sum())
-            sums["n"] += len(logits)
-            if step % opts.log_every == 0 or step == opts.steps:
-                now = time.perf_counter()
-                rec = {"step": step, "loss": sums["loss"] / sums["n"], "accuracy": sums["correct"] / sums["n"],
-                       "lr": lr_at(step - 1, opts), "grad_norm": float(grad_norm),
-                       "sec_per_step": (now - t_last) * len(logits) / sums["n"]}
-                t_last, sums = now, {"loss": 0.0, "correct": 0.0, "n": 0}
-                if validator is not None and (step % opts.val_every == 0 or step == opts.steps):
-                    rec.update(validator(net))
-                    tqdm.write(f"step {step}: val_accuracy {rec['val_accuracy']:.4f}, "
-                               f"balanced {rec['val_balanced_accuracy']:.4f}")
-                bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['accuracy']:.3f}")
-                for k, v in rec.items():
-                    if k != "step":
-                        writer.add_scalar(f"val/{k[4:]}" if k.startswith("val_") else f"train/{k}", v, step)
-                log.write(json.dumps(rec) + "\n")
-                log.flush()
-            if step % opts.checkpoint_every == 0 or step == opts.steps:
-                save(step)
-    except KeyboardInterrupt:
-        save(step)
-        print(f"\ninterrupted at step {step}; checkpoint saved, continue with --resume")
-        raise
-    finally:
-        bar.close()
-        writer.close()
-        log.close()
-        plot_visibility_curves(out / "log.jsonl", out / "training_curves.png")
-    return weights_path
+    fit(loop, net, optimizer, start)
+    return run.weights
