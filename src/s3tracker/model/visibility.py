@@ -64,7 +64,7 @@ class VisibilityConfig:
         return cfg
 
 
-def _pixel_grid_sample(frames: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
+def pixel_grid_sample(frames: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
     """frames (B, C, H, W); pix (B, ..., 2) x/y pixel coordinates (pixel centres at integers)
     -> (B, C, ...) bilinear samples, zeros outside the frame."""
     h, w = frames.shape[-2:]
@@ -98,7 +98,7 @@ def extract_patches(frame: torch.Tensor, xy: torch.Tensor, size: int, scale: flo
     if n == 0:
         return frame.new_zeros((0, 3, size, size), dtype=torch.float32)
     pix = xy[:, None, None, :] + patch_offsets(size, scale, frame.device)         # (N, P, P, 2)
-    out = _pixel_grid_sample(frame.float(), pix.reshape(1, n * size, size, 2))     # (1, 3, N*P, P)
+    out = pixel_grid_sample(frame.float(), pix.reshape(1, n * size, size, 2))     # (1, 3, N*P, P)
     return out.reshape(3, n, size, size).permute(1, 0, 2, 3).contiguous()
 
 

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from s3tracker.model.visibility import _pixel_grid_sample, patch_offsets
+from s3tracker.model.visibility import pixel_grid_sample, patch_offsets
 from s3tracker.train.frames import FrameBank
 
 KINDS = ("clean", "instrument", "smoke", "glare", "border", "wrong")
@@ -356,7 +356,7 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
         centre[wrong] = (p[wrong] + d).clamp(torch.tensor([0.0, 0.0]), torch.tensor([w - 1.0, h - 1.0]))
     half = int(math.ceil(0.5 * patch * scale * mix.zoom * 1.1 * math.sqrt(2))) + 3
     win, corner = _windows(ref_frames, p, half)
-    ref = _pixel_grid_sample(win, p[:, None, None] - corner[:, None, None] + offs)          # (B, 3, P, P)
+    ref = pixel_grid_sample(win, p[:, None, None] - corner[:, None, None] + offs)          # (B, 3, P, P)
     warp = torch.einsum("bij,pqj->bpqi", A, offs)
     if mix.elastic > 0:   # smooth displacement, zero at the centre (the point stays put)
         field = torch.stack([_smooth_noise(g, batch, patch, (3,)), _smooth_noise(g, batch, patch, (3,))], -1) - 0.5
@@ -364,7 +364,7 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
         amp = mix.elastic * scale * torch.rand(batch, 1, 1, 1, generator=g)
         warp = warp + 2 * amp * field
     win, corner = _windows(cur_frames, centre, half + int(math.ceil(2 * mix.elastic * scale)))
-    cur = _pixel_grid_sample(win, centre[:, None, None] - corner[:, None, None] + warp)
+    cur = pixel_grid_sample(win, centre[:, None, None] - corner[:, None, None] + warp)
 
     alpha = torch.zeros(batch, patch, patch)
     # label-preserving nuisances (any kind): shadows, light smoke, small spots, on ref too
