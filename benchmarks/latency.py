@@ -6,7 +6,7 @@
     .venv/bin/python benchmarks/latency.py --memory               # s3 memory over 1,000 frames
     .venv/bin/python benchmarks/latency.py --size 160x128 --frames 8 --trackers lk dis --json out.json
 
-One clip (seed 1500, an evaluation seed: never used for training) is rendered once, in
+One clip (`--seed`, default 1500: an evaluation seed, never used for training) is rendered once, in
 memory, with `render_clip`, and streamed through every tracker: `--points` (32) query
 points, and for the s3 trackers and lk also a `--grid` x `--grid` (30 x 30) grid. Every
 tracker runs in a fresh process of its own (this script re-invoked with a hidden `--one`),
@@ -273,14 +273,14 @@ def prepare_clip(args, work: Path) -> tuple[Path, dict]:
     w, h = args.size
     folder = Path(args.cache_dir) if args.cache_dir else work
     folder.mkdir(parents=True, exist_ok=True)
-    stem = f"clip_{SEED}_{w}x{h}_{args.frames}f_{args.points}p"
+    stem = f"clip_{args.seed}_{w}x{h}_{args.frames}f_{args.points}p"
     frames_path, gt_path = folder / f"{stem}.frames.npy", folder / f"{stem}.gt.npz"
     if not (frames_path.is_file() and gt_path.is_file()):
         t0 = time.perf_counter()
-        clip = render_clip(SEED, args.frames, w, h, points=args.points)
+        clip = render_clip(args.seed, args.frames, w, h, points=args.points)
         np.save(frames_path, clip.frames)
         np.savez(gt_path, queries=clip.queries, tracks=clip.tracks, visible=clip.visible)
-        print(f"rendered the clip (seed {SEED}, {w}x{h}, {args.frames} frames) in "
+        print(f"rendered the clip (seed {args.seed}, {w}x{h}, {args.frames} frames) in "
               f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)
         del clip
     with np.load(gt_path) as z:
@@ -388,6 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--size", type=parse_size, default=(1280, 1024), metavar="WxH", help="frame size (1280x1024)")
     p.add_argument("--frames", type=int, default=60, help="clip length (60)")
+    p.add_argument("--seed", type=int, default=SEED, help=f"clip seed ({SEED}; an evaluation seed, >= 1000)")
     p.add_argument("--warmup", type=int, default=5, help="first frames left out of the statistics (5)")
     p.add_argument("--points", type=int, default=32, help="query points of the clip (32)")
     p.add_argument("--grid", type=int, default=30, help="also a GRID x GRID grid for s3* and lk (30; 0: none)")
@@ -436,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     info = machine_info(args, need_torch or args.device == "cuda")
     info["precision"] = precision
     w, h = args.size
-    report: dict = {"machine": info, "clip": {"seed": SEED, "width": w, "height": h, "frames": args.frames,
+    report: dict = {"machine": info, "clip": {"seed": args.seed, "width": w, "height": h, "frames": args.frames,
                                               "points": args.points, "grid": args.grid}, "warmup": args.warmup}
     failed = False
     with tempfile.TemporaryDirectory(prefix="s3bench_") as tmp:
@@ -451,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
                     "memory_frames": args.memory_frames, "memory_sample": args.memory_sample}
             res = run_child(spec, work, "memory")
             report["memory"] = {"tracker": name, "points": args.points, **res}
-            print(f"clip: seed {SEED}, {w}x{h}, {args.frames} frames streamed forwards and backwards for "
+            print(f"clip: seed {args.seed}, {w}x{h}, {args.frames} frames streamed forwards and backwards for "
                   f"{args.memory_frames} frames; {args.points} query points\n")
             if res.get("error"):
                 print(f"memory run failed: {res['error']}")
@@ -482,7 +483,9 @@ def main(argv: list[str] | None = None) -> int:
             add_ratios(rows)
             failed = any(r.get("error") for r in rows)
             report["rows"] = rows
-            print(f"clip: seed {SEED}, {w}x{h}, {args.frames} frames; {args.points} query points"
+            hidden = 1 - float(gt["visible"][args.warmup:].mean())
+            print(f"clip: seed {args.seed}, {w}x{h}, {args.frames} frames; {args.points} query points, "
+                  f"{hidden:.0%} of them hidden per frame on average (after warm-up)"
                   + (f" and a {args.grid}x{args.grid} grid" if args.grid else "")
                   + f"; statistics after {args.warmup} warm-up frames\n")
             print(latency_table(rows))
