@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 import torch
 
+from s3tracker.data.seeds import VALIDATION
 from s3tracker.data.synthetic import render_clip
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_model
@@ -43,8 +44,8 @@ from s3tracker.model.network import S3Net
 from s3tracker.model.position import sine_position
 from s3tracker.train.views import apply_view, random_views, warp_labels
 
-VAL_SEED = 900
-MAX_VAL_SEED = 999            # validation seeds are 900-999; evaluation seeds (>= 1000) are never used
+VAL_SEED = VALIDATION.start              # validation seeds only (900-999); evaluation seeds are never used
+MAX_VAL_SEED = VALIDATION.stop - 1
 
 
 def default_checkpoint() -> Path:

@@ -132,3 +132,15 @@ def test_no_module_below_the_cli_imports_it():
                 [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             offenders += [f"{path.relative_to(package)}: {n}" for n in names if n.startswith("s3tracker.cli")]
     assert not offenders, offenders
+
+
+def test_make_data_warns_once_when_its_seeds_cross_a_range(tmp_path):
+    proc = _run("make-data", str(tmp_path / "d"), "--clips", "2", "--frames", "2", "--size", "64x64",
+                "--seed", "899", "--points", "2")
+    assert proc.returncode == 0, proc.stderr
+    warned = [line for line in proc.stderr.replace("\r", "\n").splitlines() if "warning" in line]
+    assert len(warned) == 1 and warned[0].startswith("s3tracker: warning: seeds 899-900 cross from the training "
+                                                     "into the validation seeds"), proc.stderr
+    proc = _run("make-data", str(tmp_path / "e"), "--clips", "2", "--frames", "2", "--size", "64x64",
+                "--seed", "898", "--points", "2")
+    assert proc.returncode == 0 and "warning" not in proc.stderr, proc.stderr

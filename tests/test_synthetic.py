@@ -204,3 +204,18 @@ def test_optional_h264_roundtrip():
     assert enc.frames.shape == raw.frames.shape and enc.right_frames.shape == raw.right_frames.shape
     diff = np.abs(enc.frames.astype(int) - raw.frames.astype(int)).mean()
     assert 0 < diff < 8
+
+
+def test_seed_ranges_are_one_convention():
+    from s3tracker.data import seeds
+    from s3tracker.train import options, validation
+
+    assert (seeds.TRAIN.stop, seeds.VALIDATION.start, seeds.VALIDATION.stop, seeds.EVALUATION_START) == \
+        (900, 900, 1000, 1000)
+    assert [seeds.split_of(s) for s in (0, 899, 900, 999, 1000, 1500)] == \
+        ["training", "training", "validation", "validation", "evaluation", "evaluation"]
+    assert seeds.crossing(0, 900) is None and seeds.crossing(900, 100) is None and seeds.crossing(1000, 8) is None
+    assert "training into the validation" in seeds.crossing(899, 2)
+    assert "training into the evaluation" in seeds.crossing(0, 1001)
+    for first, clips in ((validation.VAL_SEED, validation.MAX_VAL_CLIPS), (options.VAL_SEED, options.MAX_VAL_CLIPS)):
+        assert seeds.split_of(first) == seeds.split_of(first + clips - 1) == "validation"

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from s3tracker.cli import main
+from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import read_checkpoint
 from s3tracker.train.trainer import TrainOptions, train
 
@@ -59,3 +60,13 @@ def test_ddp_two_cpu_processes(moving_video, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     _, _, _, meta = read_checkpoint(tmp_path / "ddp" / "checkpoint.safetensors")
     assert meta["step"] == 2
+
+
+@pytest.mark.parametrize("name, value, message", [("steps", 0, "--steps must be at least 1"),
+                                                  ("lr", float("nan"), "--lr must be a positive finite"),
+                                                  ("weight_decay", -1.0, "--weight-decay"),
+                                                  ("val_clips", 101, r"the validation seeds 900-999")])
+def test_options_are_checked_before_anything_is_written(tmp_path, name, value, message):
+    with pytest.raises(InputError, match=message):
+        train(TrainOptions(data=[], out=str(tmp_path / "run"), device="cpu", **{name: value}))
+    assert not (tmp_path / "run").exists()

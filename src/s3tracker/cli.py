@@ -10,6 +10,7 @@ import math
 import sys
 import warnings
 
+from s3tracker.data import seeds
 from s3tracker.errors import InputError
 from s3tracker.train.options import VAL_SEED, VisibilityOptions
 
@@ -219,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--clips", type=_count(1), default=8)
     m.add_argument("--frames", type=_count(1), default=48)
     m.add_argument("--size", type=parse_size, default=(1280, 1024), help="WxH (default 1280x1024)")
-    m.add_argument("--seed", type=_count(0), default=1000, help="first seed; evaluation >= 1000, training < 900")
+    m.add_argument("--seed", type=_count(0), default=1000, help=f"first seed; {seeds.RANGES}")
     m.add_argument("--points", type=_count(1), default=48, help="query points per clip")
     m.set_defaults(func=cmd_make_data)
 
@@ -238,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=_count(0), default=0)
     r.add_argument("--checkpoint-every", type=_count(1), default=100)
     r.add_argument("--val-every", type=_count(0), default=250)
-    r.add_argument("--val-clips", type=_count(0), default=2, help="held-out synthetic clips (seeds 900+) to validate on")
+    r.add_argument("--val-clips", type=_count(0), default=2, help=f"held-out synthetic clips (seeds {seeds.VALIDATION_START}+) to validate on")
     r.add_argument("--crop-bottom", type=_count(0), default=0, help="rows to drop at the bottom (a status bar)")
     r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
     r.add_argument("--device", choices=["cpu", "cuda"])

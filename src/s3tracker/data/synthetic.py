@@ -9,8 +9,9 @@ the tissue at the analytic image->tissue map u = M_t(p); a query's trajectory is
 solution p_t of M_t(p_t) = M_0(q) (Newton steps, residual < 0.01 px). See
 `s3tracker.data.synthetic_scene` for the model.
 
-Seeds: clip i of `make_dataset` uses seed `seed + i`. By convention evaluation clips use
-seeds >= 1000 and training clips seeds < 1000, so the two never overlap.
+Seeds: clip i of `make_dataset` uses seed `seed + i`. The ranges are fixed in
+`s3tracker.data.seeds`: training < 900, validation 900-999, evaluation >= 1000, so the
+three never overlap; `make_dataset` warns when the seeds it writes cross a boundary.
 
 On disk (`make_dataset`), each clip is a STIR-layout folder `synth_<seed:05d>/`:
 `calib.json`, `left|right/seq00/frames/0ms-<end>ms-visible.mp4` (25 fps),
@@ -27,6 +28,7 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from s3tracker.data import seeds
 from s3tracker.data.synthetic_scene import FPS, NUISANCES, Scene
 from s3tracker.data.video import VideoWriter, read_frames
 from s3tracker.errors import InputError
@@ -259,7 +262,8 @@ def _write_clip(out: Path, seed: int, frames: int, width: int, height: int, poin
 def make_dataset(out: str | Path, clips: int, frames: int, width: int, height: int, seed: int,
                  points: int = 48, progress: bool = True) -> list[Path]:
     """Write `clips` synthetic STIR-layout clips under `out` (clip i uses seed `seed + i`;
-    evaluation seeds are >= 1000 by convention, training seeds < 1000) and return their left
+    the ranges of `s3tracker.data.seeds`: training < 900, validation 900-999, evaluation
+    >= 1000, and a warning when the clips cross from one into another) and return their left
     sequence folders `out/synth_<seed:05d>/left/seq00`. Each clip is built in a hidden
     temporary folder and renamed into place when complete. Sizes in pixels; 25 fps."""
     if clips < 1 or frames < 2:
@@ -268,6 +272,10 @@ def make_dataset(out: str | Path, clips: int, frames: int, width: int, height: i
         raise InputError(f"frame size must be even and at least 64x64, got {width}x{height}")
     if points < 1:
         raise InputError(f"need at least 1 query point, got {points}")
+    if seed < 0:
+        raise InputError(f"seeds are non-negative, got {seed}")
+    if (crossed := seeds.crossing(seed, clips)) is not None:
+        warnings.warn(crossed, stacklevel=2)
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)

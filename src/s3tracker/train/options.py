@@ -4,10 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from s3tracker.data.seeds import EVALUATION_START, VALIDATION
 from s3tracker.errors import InputError
 
-VAL_SEED = 950          # validation clips: 950..999 (training data < 950, evaluation >= 1000)
-MAX_VAL_CLIPS = 1000 - VAL_SEED
+# The classifier validates on the upper half of the validation seeds (950-999; its shipped
+# figures are on 950-959), clear of the clips the tracker's sweeps use (900..).
+VAL_SEED = VALIDATION.start + 50
+MAX_VAL_CLIPS = EVALUATION_START - VAL_SEED
 
 
 @dataclass
@@ -46,7 +49,7 @@ class VisibilityOptions:
         if len(self.size) != 2 or min(self.size) < 2 * self.patch_size:
             raise InputError(f"--size must be at least twice the patch size ({2 * self.patch_size} px) each way")
         if not 0 <= self.val_clips <= MAX_VAL_CLIPS:
-            raise InputError(f"--val-clips must be between 0 and {MAX_VAL_CLIPS} (seeds {VAL_SEED}..999)")
+            raise InputError(f"--val-clips must be between 0 and {MAX_VAL_CLIPS} (seeds {VAL_SEED}..{EVALUATION_START - 1})")
         if self.val_frames < 2:
             raise InputError("--val-frames must be at least 2")
         if self.lr <= 0 or self.checkpoint_every < 1 or self.log_every < 1 or self.val_every < 0:

@@ -21,6 +21,7 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
+from s3tracker.data.seeds import VALIDATION
 from s3tracker.errors import InputError
 from s3tracker.model.config import get_config
 from s3tracker.model.network import S3Net
@@ -70,6 +71,9 @@ class TrainOptions:
         for name in ("val_every", "val_clips", "crop_bottom", "seed", "warmup"):
             if getattr(self, name) < 0:
                 raise InputError(f"--{name.replace('_', '-')} must be non-negative")
+        if self.val_clips > len(VALIDATION):
+            raise InputError(f"--val-clips must be at most {len(VALIDATION)} (the validation seeds "
+                             f"{VALIDATION.start}-{VALIDATION.stop - 1})")
         for name in ("lr", "grad_clip"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InputError(f"--{name.replace('_', '-')} must be a positive finite number")

@@ -1,8 +1,8 @@
 """Validation during training: tracking accuracy on held-out synthetic clips.
 
-Their ground truth is used only for this log, never by the loss. Validation seeds
-(VAL_SEED + i) are disjoint from the training convention (< 900) and the evaluation
-convention (>= 1000).
+Their ground truth is used only for this log, never by the loss. The clips are the first
+validation seeds (VAL_SEED + i, `s3tracker.data.seeds.VALIDATION`: 900-999), disjoint from
+the training (< 900) and the evaluation (>= 1000) seeds.
 """
 
 from __future__ import annotations
@@ -10,13 +10,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from s3tracker.data.seeds import VALIDATION
 from s3tracker.data.synthetic import render_clip
 from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
 from s3tracker.model.fine import FineMatcher, FineNet
 from s3tracker.model.network import S3Net
 from s3tracker.tracking.s3 import S3Tracker
 
-VAL_SEED = 900
+VAL_SEED = VALIDATION.start
+MAX_VAL_CLIPS = len(VALIDATION)
 
 
 class Validator:

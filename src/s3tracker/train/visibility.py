@@ -2,8 +2,8 @@
 
 Labels come by construction (`s3tracker.train.occlusions`): synthetic occluders pasted
 onto patches of unlabelled frames. Validation uses held-out synthetic clips rendered with
-exact ground truth (seeds VAL_SEED.. VAL_SEED + 9 by default, never the evaluation seeds
->= 1000): each ground-truth point at each frame t >= 1 is classified from its frame-0 patch
+exact ground truth (validation seeds VAL_SEED.. VAL_SEED + 9 by default, of the ranges in
+`s3tracker.data.seeds`; never the evaluation seeds): each ground-truth point at each frame t >= 1 is classified from its frame-0 patch
 and the patch at its true position, and scored against the exact visibility.
 
 Run directory RUN/ and fault rules as for every trainer (`s3tracker.train.run`):
