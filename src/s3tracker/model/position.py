@@ -8,8 +8,10 @@ import torch
 
 
 def sine_position(dim: int, height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    """(1, dim, height, width) encoding: the first dim/2 channels encode y, the rest x, each
-    half as interleaved-frequency sines then cosines of the coordinate normalised to [0, 2pi]."""
+    """(1, dim, height, width) encoding: the first dim/2 channels encode y, the rest x. Each
+    half is concatenated, not interleaved: dim/4 sines, then the dim/4 cosines, of the
+    coordinate (pixel centres normalised to [0, 2pi]) divided by 10000^(k / (dim/4)),
+    k = 0..dim/4-1."""
     if dim % 4:
         raise ValueError("positional encoding needs dim divisible by 4")
     quarter = dim // 4

@@ -1,10 +1,10 @@
 """Visibility classifier: is a tracked point still visible in the current frame?
 
-Per point it compares a reference patch (the point's appearance at its last visible frame)
-with the current patch around its tracked position; both are (3, P, P) floats in [0, 1]
-sampled by `extract_patches` from frames at the config's working size `image_size` (or
-from a larger frame with `scale` = that frame's width / image_size width, so a patch
-always spans the same part of the scene). The point sits at pixel (P // 2, P // 2) of a
+Per point it compares a reference patch (the point's appearance at its query frame, where
+it was asked for, as `S3Tracker` uses it) with the current patch around its tracked
+position; both are (3, P, P) floats in [0, 1] sampled by `extract_patches` from frames at
+the config's working size `image_size` (or from a larger frame with `scale` = that frame's
+width / image_size width, so a patch always spans the same part of the scene). The point sits at pixel (P // 2, P // 2) of a
 patch. Output: one logit per point, > 0 = visible.
 
 Network: the pair is stacked with its absolute difference (9 channels) and passed through

@@ -229,8 +229,8 @@ class DISTracker(Tracker):
 
     Defaults: preset "medium" (patch 8 px, stride 3 px, variational refinement at every
     scale): clearly more accurate than "fast" on weakly textured tissue, and at 1280x1024
-    still fast enough for a streaming baseline (two flows per frame, see the timings in
-    the report); "fast" and "ultrafast" are available.
+    still fast enough for a streaming baseline (two flows per frame; its timings are the
+    `dis` rows of `benchmarks/latency.py`); "fast" and "ultrafast" are available.
     fb_threshold None -> fb_px_per_640 * width / 640 px, 1 px per 640 as for LK (2 px at
     1280): on the real clips in ../shared/data DIS's FB errors on tissue have the same
     median (~0.05-0.2 px) as LK's, and its smoothed flow already makes the check more
