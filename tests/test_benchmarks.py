@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 LATENCY = Path(__file__).resolve().parents[1] / "benchmarks" / "latency.py"
 
 
@@ -38,6 +40,7 @@ def test_latency_json_rows(tmp_path: Path):
     assert lk32["mean_err_px"] is not None and lk32["mean_err_px"] >= 0 and lk900["mean_err_px"] is None
 
 
+@pytest.mark.slow
 def test_tune_visibility_prints_every_setting():
     tune = LATENCY.with_name("tune_visibility.py")
     proc = subprocess.run([sys.executable, str(tune), "--clips", "1", "--frames", "5", "--points", "6",

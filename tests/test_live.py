@@ -544,6 +544,7 @@ def test_points_that_leave_the_mask_count_as_hidden(moving_video, tmp_path):
     assert (vis[:, 0] == (x[:, 0] < 59.5)).all() and vis[0, 0] and not vis[-1, 0]
 
 
+@pytest.mark.slow
 def test_live_benchmark_end_to_end(tmp_path):
     """benchmarks/live.py at a tiny size: a paced TCP replay into the real `--realtime` CLI."""
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "live.py"

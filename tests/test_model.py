@@ -30,9 +30,19 @@ def test_shapes_of_named_configs(name):
     assert e.shape == (2, cfg.dim, h // cfg.stride, w // cfg.stride)
     g0, g1 = net.pair(e, e.flip(0))
     assert g0.shape == g1.shape == e.shape
-    a = transition(g0, g1)
-    assert a.shape == (2, e.shape[2] * e.shape[3], e.shape[2] * e.shape[3])
-    assert torch.allclose(a.sum(-1), torch.ones(1))
+    assert transition(g0, g1).shape == (2, e.shape[2] * e.shape[3], e.shape[2] * e.shape[3])
+
+
+def test_transition_rows_say_where_each_location_moves():
+    torch.manual_seed(0)
+    h, w, d = 5, 6, 32
+    f0 = 2 * torch.randn(1, d, h, w)
+    f1 = torch.roll(f0, shifts=1, dims=3)                 # frame 1: everything one node to the right
+    a = transition(f0, f1)
+    rows, cols = f0.flatten(2)[0].T, f1.flatten(2)[0].T   # (HW, d): location i's feature
+    assert torch.allclose(a[0], (rows @ cols.T / math.sqrt(d)).softmax(dim=1), atol=1e-6)
+    i = torch.arange(h * w)
+    assert torch.equal(a[0].argmax(dim=1), i // w * w + (i % w + 1) % w)     # row i peaks where i went
 
 
 def test_position_encoding_halves():
@@ -42,16 +52,42 @@ def test_position_encoding_halves():
     assert torch.allclose(pos[0, 8:, 0, :], pos[0, 8:, 3, :])      # x half constant along y
 
 
-def test_shifted_windows_match_global_when_windows_cover_the_map():
+def _window_mask(h: int, w: int, windows: int, shift: bool) -> torch.Tensor:
+    """(HW, HW) bool: the tokens each token may attend to, stated in the map's own coordinates:
+    the same window of a windows x windows grid, moved by half a window when `shift`, with
+    the windows cut at the map's edges (no wrap-around)."""
+    wh, ww = h // windows, w // windows
+    sh, sw = (wh // 2, ww // 2) if shift else (0, 0)
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    wy, wx = torch.div(ys - sh, wh, rounding_mode="floor"), torch.div(xs - sw, ww, rounding_mode="floor")
+    ids = ((wy + 1) * (windows + 2) + wx + 1).flatten()
+    return ids[:, None] == ids[None, :]
+
+
+def _masked_global(layer, x: torch.Tensor, source: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+    """AttentionLayer's computation as global attention under an explicit mask."""
+    q, k, v = layer.q(x), layer.k(source), layer.v(source)
+    logits = q @ k.transpose(1, 2) / math.sqrt(x.shape[-1])
+    msg = layer.norm1(layer.merge(logits.masked_fill(~allowed, float("-inf")).softmax(dim=-1) @ v))
+    if layer.ffn is not None:
+        msg = layer.norm2(layer.ffn(torch.cat([x, msg], dim=-1)))
+    return x + msg
+
+
+@pytest.mark.parametrize("h, w, windows", [(8, 8, 2), (12, 8, 2), (16, 16, 4)])
+def test_windowed_attention_is_global_attention_masked_to_shifted_windows(h, w, windows):
     torch.manual_seed(0)
-    t1 = PairTransformer(16, 2, windows=1, ffn_expansion=1)
-    t2 = PairTransformer(16, 2, windows=2, ffn_expansion=1)
-    t2.load_state_dict(t1.state_dict())
-    f = torch.randn(1, 16, 8, 8)
-    a, _ = t1(f, f)
-    b, _ = t2(f, f)
-    assert a.shape == b.shape and not torch.allclose(a, b)       # windows restrict attention
-    assert torch.isfinite(b).all()
+    t = PairTransformer(16, 3, windows=windows, ffn_expansion=1)
+    f0, f1 = torch.randn(2, 16, h, w), torch.randn(2, 16, h, w)
+    with torch.no_grad():
+        out0, out1 = t(f0, f1)
+        x = torch.cat([f0, f1]).flatten(2).transpose(1, 2)                 # (2B, HW, C)
+        for i, block in enumerate(t.blocks):                               # shifted on odd blocks
+            allowed = _window_mask(h, w, windows, shift=i % 2 == 1)
+            other = torch.cat([x[2:], x[:2]])                              # the other frame, as the block got it
+            x = _masked_global(block.cross_attn, _masked_global(block.self_attn, x, x, allowed), other, allowed)
+    ref = x.transpose(1, 2).reshape(4, 16, h, w)
+    assert torch.allclose(out0, ref[:2], atol=1e-5) and torch.allclose(out1, ref[2:], atol=1e-5)
 
 
 def test_windowed_soft_argmax_reads_the_peak():

@@ -494,6 +494,7 @@ def _tensors(path: Path) -> dict[str, torch.Tensor]:
     return {**{f"model.{k}": v for k, v in model.items()}, **other}
 
 
+@pytest.mark.slow
 def test_sigkill_during_training_then_resume_equals_an_uninterrupted_run(moving_video, tmp_path):
     n = 12
     py = [sys.executable, "-m", "s3tracker"]
@@ -716,6 +717,7 @@ def test_checkpoint_refusals_say_why(tmp_path):
         assert needle in msg and str(path) in msg and "\n" not in msg, (name, msg)
 
 
+@pytest.mark.slow
 def test_a_pickle_renamed_safetensors_is_refused_and_never_unpickled(moving_video, tmp_path):
     marker = tmp_path / "unpickled"
     plain = tmp_path / "plain.safetensors"
@@ -821,6 +823,7 @@ def test_tracking_and_training_never_touch_the_network(no_network, moving_video,
 # 6. Determinism
 # --------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_tracks_are_bitwise_repeatable(moving_video, tiny_checkpoint, tmp_path):
     q = _queries(tmp_path / "q.csv", "0,40,40\n0,70.25,20.5\n4,30,60\n")
     runs = {}
@@ -837,6 +840,7 @@ def test_tracks_are_bitwise_repeatable(moving_video, tiny_checkpoint, tmp_path):
     assert not np.array_equal(runs["lk"], runs["s3"])       # two different trackers really ran
 
 
+@pytest.mark.slow
 def test_training_twice_with_one_seed_gives_identical_weights(moving_video, tmp_path):
     from s3tracker.train.trainer import TrainOptions, train
 

@@ -1,6 +1,6 @@
 """The model tracker: streaming mechanics, visibility, rollback, the online API."""
 
-import resource
+from collections import deque
 
 import cv2
 import numpy as np
@@ -56,37 +56,65 @@ def test_online_session_equals_whole_video_and_late_queries_join():
     np.testing.assert_array_equal(tracks[:3, 1], np.tile([60.5, 70], (3, 1)))     # before joining: the query
 
 
+def held(obj, stop: tuple[type, ...]) -> tuple[int, int]:
+    """(bytes of the arrays and tensors, number of container items) reachable from obj's
+    attributes, not through instances of `stop`."""
+    seen, total, items, todo = set(), 0, 0, [obj]
+    while todo:
+        o = todo.pop()
+        if id(o) in seen or isinstance(o, (*stop, type, torch.nn.Module)) or callable(o) and not hasattr(o, "__dict__"):
+            continue
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            total += o.nbytes
+        elif isinstance(o, torch.Tensor):
+            total += o.numel() * o.element_size()
+        elif isinstance(o, dict):
+            items += len(o)
+            todo += [*o.keys(), *o.values()]
+        elif isinstance(o, (list, tuple, set, frozenset, deque)):
+            items += len(o)
+            todo += list(o)
+        elif hasattr(o, "__dict__"):
+            todo += list(vars(o).values())
+    return total, items
+
+
+@pytest.mark.slow
 def test_long_stream_keeps_memory_flat():
     tracker = tiny_tracker()
-    tracker.classifier = None          # the cycle check and rollback alone: keeps 2,000 frames fast
+    tracker.classifier = None          # the cycle check and rollback alone: keeps 1,000 frames fast
     rng = np.random.default_rng(0)
     frames = [texture(64, 80, seed=s) for s in range(4)]
     session = tracker.online(np.array([[0, 20, 20], [0, 40, 30], [0, 60, 50]], np.float64))
-    peak = []
-    for t in range(2000):
+    sizes = []
+    for t in range(1000):
         session.step(frames[int(rng.integers(4))])          # random jumps: points get lost and anchored
         assert len(session.anchors) <= tracker.max_anchors
-        if t in (199, 1999):
-            peak.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-    assert peak[1] - peak[0] < 20_000         # KiB: no growth with the stream's length
+        if t % 10 == 9:
+            sizes.append(held(session, stop=(S3Tracker,)))  # the session's own state: no weights
+    first, second = np.array(sizes[:50]), np.array(sizes[50:])            # frames 0-499, 500-999
+    assert (second.max(axis=0) <= first.max(axis=0)).all(), (first.max(axis=0), second.max(axis=0))
 
 
-def _trained() -> S3Tracker:
+def _trained(**options) -> S3Tracker:
+    """The packaged checkpoint (part of the installation: fail, never skip, without it)."""
     try:
-        return S3Tracker(default_checkpoint(), visibility_checkpoint=None)
-    except Exception as exc:     # the packaged checkpoint is part of the installation
+        return S3Tracker(checkpoint=default_checkpoint(), **options)
+    except Exception as exc:
         pytest.fail(f"default checkpoint unavailable: {exc}")
 
 
 def test_trained_model_follows_motion():
     frames = shifting(10, step=3.0)
     q = np.array([[0, 50, 50], [0, 80, 64], [0, 100, 80]], np.float64)
-    tracks, visible = make_tracker("s3-novis").track(frames, q)
+    tracks, visible = _trained(visibility=False).track(frames, q)
     expected = q[:, 1:] + np.array([3.0 * 9, 0])
     assert np.abs(tracks[-1] - expected).max() < 2.0
     assert visible.all()
 
 
+@pytest.mark.slow
 def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
     # a grey instrument covers the point's tissue on frames 4..8 while the texture keeps moving
     step = 2.0

@@ -104,6 +104,7 @@ def _rounded_inside(tracks):
     return r, inside
 
 
+@pytest.mark.slow
 def test_visibility_false_under_instruments_and_outside():
     occluded = outside = 0
     for seed in (1000, 1001, 1002, 1003):

@@ -20,6 +20,7 @@ def _opts(video: Path, out: Path, steps: int, **kw) -> TrainOptions:
                         warmup=2, checkpoint_every=2, log_every=1, val_every=0, progress=False, device="cpu", **kw)
 
 
+@pytest.mark.slow
 def test_resume_matches_an_uninterrupted_run(moving_video, tmp_path):
     train(_opts(moving_video, tmp_path / "full", 4))
     train(_opts(moving_video, tmp_path / "split", 2))
@@ -48,6 +49,7 @@ def test_cli_train_and_refused_inputs(moving_video, tmp_path, capsys):
     assert rc == 2 and "this run asks for" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes(moving_video, tmp_path):
     torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent)) or shutil.which("torchrun")
     if torchrun is None:

@@ -97,6 +97,7 @@ def _train(bank, opts, monkeypatch):
     return train_visibility(opts)
 
 
+@pytest.mark.slow
 def test_training_reduces_the_loss(bank, tmp_path, monkeypatch):
     torch.manual_seed(0)
     path = _train(bank, _opts(tmp_path, "run", 40, lr=3e-3), monkeypatch)
@@ -109,6 +110,7 @@ def test_training_reduces_the_loss(bank, tmp_path, monkeypatch):
     assert not net.training and net.patch_size == P
 
 
+@pytest.mark.slow
 def test_resume_continues_from_the_saved_step(bank, tmp_path, monkeypatch):
     # (the learning rate depends on the step count after the warm-up: stop within it)
     _train(bank, _opts(tmp_path, "full", 10, warmup=5), monkeypatch)
@@ -159,3 +161,4 @@ def test_cli_turns_bad_inputs_into_input_errors(tmp_path, moving_video):
             args.func(args)
     args = parser.parse_args(base + ["--data", str(moving_video), "--steps", "2"])
     assert args.func(args) == 0 and (tmp_path / "r" / "visibility.safetensors").is_file()
+
