@@ -162,3 +162,16 @@ def test_cli_turns_bad_inputs_into_input_errors(tmp_path, moving_video):
     args = parser.parse_args(base + ["--data", str(moving_video), "--steps", "2"])
     assert args.func(args) == 0 and (tmp_path / "r" / "visibility.safetensors").is_file()
 
+
+@pytest.mark.parametrize("config, message", [
+    ({"name": "v", "hidden": 10**9}, "hidden must be an integer"),
+    ({"name": "v", "channels": [4096] * 4, "patch_size": 1024}, "parameters, more than"),
+    ({"name": "v", "patch_size": 12}, "multiple of 8"),
+    ({"name": "v", "channels": [1, 2, "x", 4]}, "channels must be an integer"),
+    ({"name": "v", "hidden": True}, "hidden must be an integer"),
+    ([1], "must be a JSON object"),
+    ({"name": "v", "depth": 3}, "unknown or missing keys")])
+def test_config_checks_are_modelconfigs(config, message):
+    with pytest.raises(InputError, match=message):
+        VisibilityConfig.from_dict(config)
+    assert VisibilityConfig.from_dict(VisibilityConfig().to_dict()) == VisibilityConfig()

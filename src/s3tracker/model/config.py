@@ -7,6 +7,47 @@ from dataclasses import asdict, dataclass, fields
 from s3tracker.errors import InputError
 
 
+def checked_config(cls: type, d, integers: dict[str, tuple[int, int]],
+                   integer_lists: dict[str, tuple[int, int, int]], what: str = "checkpoint config") -> dict:
+    """The checks every network config read from a checkpoint goes through (so a corrupt or
+    hostile file cannot ask for a network of absurd size): `d` must be a JSON object with
+    only `cls`'s fields and a string `name`; each key of `integers` an integer in [lo, hi];
+    each key of `integer_lists` (n, lo, hi) a list of n such integers. Returns a copy of `d`
+    with the lists as tuples, ready for `cls(**d)`; `InputError` otherwise. Used by
+    ModelConfig and VisibilityConfig; then `check_parameter_count` on the built config."""
+    if not isinstance(d, dict):
+        raise InputError(f"{what} must be a JSON object, found a JSON {type(d).__name__}")
+    unknown = set(d) - {f.name for f in fields(cls)}
+    if unknown or "name" not in d:
+        raise InputError(f"{what} has unknown or missing keys: {sorted(unknown) or ['name']}")
+    if not isinstance(d["name"], str):
+        raise InputError(f"{what}: name must be a string")
+
+    def integer(key: str, v, lo: int, hi: int) -> int:
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise InputError(f"{what}: {key} must be an integer in [{lo}, {hi}], found {str(v)[:40]!r}")
+        return v
+
+    d = dict(d)
+    for key, (n, lo, hi) in integer_lists.items():
+        if key in d:
+            v = d[key]
+            if not isinstance(v, (list, tuple)) or len(v) != n:
+                raise InputError(f"{what}: {key} must be a list of {n} integers, found {str(v)[:40]!r}")
+            d[key] = tuple(integer(key, x, lo, hi) for x in v)
+    for key, (lo, hi) in integers.items():
+        if key in d:
+            integer(key, d[key], lo, hi)
+    return d
+
+
+def check_parameter_count(count: int, what: str = "checkpoint config") -> None:
+    """`InputError` when a config describes more than MAX_PARAMETERS parameters."""
+    if count > MAX_PARAMETERS:
+        raise InputError(f"{what} describes a network of about {count:.2g} parameters, more than this "
+                         f"s3tracker builds ({MAX_PARAMETERS:.0e})")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Architecture and working resolution of one S3-Tracker model.
@@ -33,41 +74,14 @@ class ModelConfig:
     def from_dict(cls, d: dict) -> "ModelConfig":
         """Parse a checkpoint's config, checking every field's type and range (so a corrupt or
         hostile file cannot ask for a network of absurd size); `InputError` otherwise."""
-        if not isinstance(d, dict):
-            raise InputError(f"checkpoint config must be a JSON object, found a JSON {type(d).__name__}")
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown or "name" not in d:
-            raise InputError(f"checkpoint config has unknown or missing keys: {sorted(unknown) or ['name']}")
-
-        def integer(key: str, v, lo: int, hi: int) -> int:
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise InputError(f"checkpoint config: {key} must be an integer in [{lo}, {hi}], "
-                                 f"found {str(v)[:40]!r}")
-            return v
-
-        def integers(key: str, v, n: int, lo: int, hi: int) -> tuple[int, ...]:
-            if not isinstance(v, (list, tuple)) or len(v) != n:
-                raise InputError(f"checkpoint config: {key} must be a list of {n} integers, found {str(v)[:40]!r}")
-            return tuple(integer(key, x, lo, hi) for x in v)
-
-        if not isinstance(d["name"], str):
-            raise InputError("checkpoint config: name must be a string")
-        d = dict(d)
-        if "channels" in d:
-            d["channels"] = integers("channels", d["channels"], 3, 1, 4096)
-        if "image_size" in d:
-            d["image_size"] = integers("image_size", d["image_size"], 2, 16, 16384)
-        for key, hi in (("dim", 4096), ("blocks", 64), ("windows", 64), ("ffn_expansion", 16), ("stride", 8)):
-            if key in d:
-                integer(key, d[key], 1, hi)
+        d = checked_config(cls, d, {"dim": (1, 4096), "blocks": (1, 64), "windows": (1, 64),
+                                    "ffn_expansion": (1, 16), "stride": (1, 8)},
+                           {"channels": (3, 1, 4096), "image_size": (2, 16, 16384)})
         cfg = cls(**d)
         if cfg.stride not in (4, 8) or cfg.dim % 4:
             raise InputError(f"checkpoint config is not a valid model (stride must be 4 or 8, dim a "
                              f"multiple of 4): {str(d)[:200]}")
-        if cfg.approx_parameters() > MAX_PARAMETERS:
-            raise InputError(f"checkpoint config describes a network of about {cfg.approx_parameters():.2g} "
-                             f"parameters, more than this s3tracker builds ({MAX_PARAMETERS:.0e})")
+        check_parameter_count(cfg.approx_parameters())
         return cfg
 
     def approx_parameters(self) -> int:

@@ -16,7 +16,7 @@ counts) into a two-layer head. About 10 MFLOP-MACs per point.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
@@ -24,6 +24,7 @@ from torch import nn
 
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_state_checked, read_checkpoint
+from s3tracker.model.config import check_parameter_count, checked_config
 from s3tracker.model.encoder import ResidualBlock
 
 KIND = "visibility"
@@ -46,22 +47,22 @@ class VisibilityConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "VisibilityConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown or "name" not in d:
-            raise InputError(f"visibility checkpoint config has unknown or missing keys: {sorted(unknown) or ['name']}")
-        d = dict(d)
-        for key in ("channels", "image_size"):
-            if key in d:
-                d[key] = tuple(int(v) for v in d[key])
-        try:
-            cfg = cls(**d)
-        except TypeError as exc:
-            raise InputError(f"visibility checkpoint config is unreadable: {exc}") from None
-        if cfg.patch_size < 8 or cfg.patch_size % 8 or len(cfg.channels) != 4 or min(cfg.channels) < 1 \
-                or cfg.hidden < 1 or len(cfg.image_size) != 2 or min(cfg.image_size) < 8:
-            raise InputError(f"visibility checkpoint config is not a valid model: {d}")
+        """Parse a checkpoint's config with the checks of `ModelConfig.from_dict` (types,
+        ranges, parameter count: `s3tracker.model.config.checked_config`); `InputError` otherwise."""
+        what = "visibility checkpoint config"
+        d = checked_config(cls, d, {"patch_size": (8, 1024), "hidden": (1, 65536)},
+                           {"channels": (4, 1, 4096), "image_size": (2, 8, 16384)}, what)
+        cfg = cls(**d)
+        if cfg.patch_size % 8:
+            raise InputError(f"{what} is not a valid model (patch_size must be a multiple of 8): {str(d)[:200]}")
+        check_parameter_count(cfg.approx_parameters(), what)
         return cfg
+
+    def approx_parameters(self) -> int:
+        """The classifier's parameter count, less the norms' (convolutions and the head)."""
+        c0, c1, c2, c3 = self.channels
+        stages = sum(9 * a * b + 9 * b * b + a * b for a, b in ((c0, c1), (c1, c2), (c2, c3)))
+        return 81 * c0 + stages + c3 * (self.patch_size // 8) ** 2 * self.hidden + 2 * self.hidden + 1
 
 
 def pixel_grid_sample(frames: torch.Tensor, pix: torch.Tensor) -> torch.Tensor:
