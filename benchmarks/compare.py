@@ -1,6 +1,6 @@
 """Compare trackers on a generated evaluation set: the README's results table.
 
-    .venv/bin/python benchmarks/compare.py      # zero, lk, dis, s3-coarse, s3-learned, s3-novis, s3 at 1280x1024
+    .venv/bin/python benchmarks/compare.py      # zero, lk, dis, s3-coarse, s3-novis, s3, s3-lk at 1280x1024
     .venv/bin/python benchmarks/compare.py --ablation   # s3 with one part changed per row
 
 Generates the evaluation set if it is not there yet (`s3tracker make-data data/eval
@@ -26,12 +26,12 @@ from s3tracker.eval.metrics import STIR_THRESHOLDS
 
 
 ABLATION: list[tuple[str, str, dict]] = [
-    ("s3 (default: both references, fine on, refinement on)", "s3", {}),
+    ("s3 (default: both references, fine on, refinement off)", "s3", {}),
     ("chained only", "s3", {"references": "chain"}),
     ("direct only", "s3", {"references": "direct"}),
     ("fine stage off", "s3", {"fine": False}),
-    ("refinement off (s3-learned)", "s3", {"refine": False}),
-    ("fine off, refinement off", "s3", {"fine": False, "refine": False}),
+    ("refinement on (s3-lk)", "s3", {"refine": True}),
+    ("fine off, refinement on (the previous s3)", "s3", {"fine": False, "refine": True}),
 ]
 
 
@@ -83,7 +83,7 @@ def plot(results: list[dict], path: Path) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default="data/eval")
-    p.add_argument("--trackers", nargs="+", default=["zero", "lk", "dis", "s3-coarse", "s3-learned", "s3-novis", "s3"])
+    p.add_argument("--trackers", nargs="+", default=["zero", "lk", "dis", "s3-coarse", "s3-novis", "s3", "s3-lk"])
     p.add_argument("--ablation", action="store_true", help="run the ablation rows instead of --trackers")
     p.add_argument("--out", default="outputs/compare", help="per-tracker JSON results")
     p.add_argument("--plot", default="docs/stir_accuracy.png")

@@ -23,7 +23,7 @@ from s3tracker.model.fine import KIND, FineConfig, load_fine
 from s3tracker.train.validation import FineValidator
 
 KEYS = (("val_fine_within_1px", "fine alone, within 1 px"), ("val_fine_within_2px", "fine alone, within 2 px"),
-        ("val_stir_delta_avg", "s3-learned tracker, STIR δavg"))
+        ("val_stir_delta_avg", "learned-only tracker, STIR δavg"))
 
 
 def main() -> None:

@@ -46,13 +46,13 @@ SETTINGS: list[tuple[str, str, dict]] = [
 FINE_SETTINGS: list[tuple[str, str, dict]] = [
     ("lk", "lk", {}),
     ("s3 (defaults)", "s3", {}),
-    ("s3-learned (no refinement)", "s3-learned", {}),
+    ("s3-lk (with the Lucas-Kanade polish)", "s3-lk", {}),
     ("fine FB 1 sample", "s3", {"fine_threshold": 1.0}),
     ("fine FB 4 samples", "s3", {"fine_threshold": 4.0}),
     ("fine FB 8 samples", "s3", {"fine_threshold": 8.0}),
-    ("learned, FB 4 samples", "s3-learned", {"fine_threshold": 4.0}),
-    ("learned, chained only", "s3-learned", {"references": "chain"}),
-    ("learned, direct only", "s3-learned", {"references": "direct"}),
+    ("chained only", "s3", {"references": "chain"}),
+    ("direct only", "s3", {"references": "direct"}),
+    ("no re-centred read", "s3", {"recentre": False}),
 ]
 
 

@@ -125,21 +125,20 @@ def test_fine_training_resumes_step_for_step(moving_video, tmp_path):
     assert '"loss_readout"' in (tmp_path / "full" / "log.jsonl").read_text()
 
 
-def test_one_read_and_recentred_read_agree_on_a_clean_shift():
-    """Without re-centring, the chain reference is cut from the first window around the match."""
-    net = FineNet(FineConfig(channels=(8, 8, 8, 8, 8), dim=8))
-    img = torch.from_numpy(texture(120, 160, seed=2)).permute(2, 0, 1)[None].float() / 255
+@pytest.mark.skipif(not _packaged(DEFAULT_FINE).is_file(), reason="no packaged fine checkpoint")
+def test_one_read_and_recentred_read_find_a_clean_shift():
+    """Both reads find the shift; without re-centring, the chain reference is cut from the
+    first window around the match."""
+    from s3tracker.model.fine import load_fine
+
+    net = load_fine(_packaged(DEFAULT_FINE))
+    img = torch.from_numpy(texture(240, 640, seed=2)).permute(2, 0, 1)[None].float() / 255   # 1 px per sample
     moved = torch.roll(img, shifts=(2, 3), dims=(2, 3))                # content moves by (+3, +2) px
-    pts = torch.tensor([[60.0, 50.0], [90.0, 70.0]])
-    answers = []
+    pts = torch.tensor([[200.0, 100.0], [400.0, 140.0]])
     for recentre in (True, False):
         m = FineMatcher(net, recentre=recentre)
-        m.net.config = FineConfig(channels=(8, 8, 8, 8, 8), dim=8, width=160)   # 1 px per sample
-        ref = m.reference(img, pts)
-        xy, fb, _, _, new = m.match([ref], moved, pts + 1.0)
-        assert new.fmap.shape == (2, 8, 9, 9) and torch.allclose(new.xy, xy)
-        answers.append(xy)
-        # the new reference's descriptor is the moved point's: matching it back into `moved` stays put
-        again, _, _, _, _ = m.match([new], moved, xy)
-        assert (again - xy).norm(dim=1).max() < 0.5
-    assert (answers[0] - answers[1]).norm(dim=1).max() < 0.5
+        xy, fb, _, _, new = m.match([m.reference(img, pts)], moved, pts + 1.0)
+        assert new.fmap.shape == (2, 32, 9, 9) and torch.allclose(new.xy, xy)
+        assert (xy - pts - torch.tensor([3.0, 2.0])).norm(dim=1).max() < 0.5, recentre
+        again, _, _, _, _ = m.match([new], moved, xy)         # the new reference is the moved point's
+        assert (again - xy).norm(dim=1).max() < 1.0

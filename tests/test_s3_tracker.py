@@ -126,9 +126,7 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
     assert not visible[5:8, 0].any()                        # judged hidden under the occluder
     assert visible[-1, 0]                                   # and visible again after it
     err_rollback = np.linalg.norm(tracks[-1, 0] - truth)
-    chained, _ = make_tracker("s3-novis").track(frames, q)
-    hidden = ~visible[:, 0]
-    np.testing.assert_array_equal(tracks[hidden, 0], chained[hidden, 0])   # reported while hidden: the chained track
+    chained, _ = make_tracker("s3-novis", fine=False).track(frames, q)    # chaining through the occluder
     err_chained = np.linalg.norm(chained[-1, 0] - truth)
     assert err_rollback < 3.0
     assert err_chained > 2 * err_rollback

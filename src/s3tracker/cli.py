@@ -51,7 +51,8 @@ def _learning_rate(text: str) -> float:
 
 def _tracker_options(args: argparse.Namespace) -> dict:
     """--checkpoint and --device, which only the model tracker takes."""
-    opts = {k: v for k in ("checkpoint", "visibility_checkpoint", "device") if (v := getattr(args, k, None))}
+    opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "device")
+            if (v := getattr(args, k, None))}
     if opts and not args.tracker.startswith("s3"):
         raise InputError(f"--{'/--'.join(opts).replace('_', '-')} applies to the s3 trackers only")
     return opts
@@ -183,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "t, pts_s, latency_ms, skipped, corrupt, points [[x,y,visible]]")
     t.add_argument("--tracker", default="s3", help="s3 (default), lk, dis or zero")
     t.add_argument("--checkpoint", help="model checkpoint (.safetensors) for --tracker s3")
+    t.add_argument("--fine-checkpoint", help="fine-stage checkpoint (train --stage fine) for --tracker s3")
     t.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for --tracker s3")
     t.add_argument("--device", choices=["cpu", "cuda"], help="device for --tracker s3 (default cpu)")
     f = t.add_mutually_exclusive_group()
@@ -210,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--tracker", default="s3")
     e.add_argument("--json", required=True, help="output JSON; the STIRMetrics positions file is written beside it")
     e.add_argument("--checkpoint")
+    e.add_argument("--fine-checkpoint")
     e.add_argument("--visibility-checkpoint")
     e.add_argument("--device", choices=["cpu", "cuda"])
     e.add_argument("--max-clips", type=_count(1), help="evaluate only the first N clips")

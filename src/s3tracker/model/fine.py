@@ -116,16 +116,23 @@ def sample_patches(frame: torch.Tensor, centres: torch.Tensor, size: int, step: 
     return out
 
 
-def window_readout(desc: torch.Tensor, fmap: torch.Tensor, scale: torch.Tensor
+def window_readout(desc: torch.Tensor, fmap: torch.Tensor, scale: torch.Tensor, around_peak: int | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """desc (n, C) unit; fmap (n, C, S, S) -> (offset (n, 2) x/y samples of the soft-argmax
-    from the window's centre sample, peak (n,) the largest probability in the window)."""
+    from the window's centre sample, peak (n,) the largest probability in the window).
+    `around_peak` = r restricts the soft-argmax to the (2r + 1)^2 samples around the
+    argmax (renormalised), which keeps far, asymmetric similarities from biasing it."""
     n, _, s, _ = fmap.shape
-    prob = (torch.einsum("nc,nchw->nhw", desc, fmap) * scale).flatten(1).softmax(-1)   # (n, S*S)
-    r = torch.arange(s, dtype=prob.dtype, device=prob.device) - s // 2
+    logits = (torch.einsum("nc,nchw->nhw", desc, fmap) * scale).flatten(1)             # (n, S*S)
+    r = torch.arange(s, dtype=logits.dtype, device=logits.device) - s // 2
     gy, gx = torch.meshgrid(r, r, indexing="ij")
     grid = torch.stack([gx.flatten(), gy.flatten()], -1)                                # (S*S, 2)
-    return prob @ grid, prob.max(-1).values
+    peak = logits.softmax(-1).max(-1).values
+    if around_peak is not None:
+        best = grid[logits.argmax(-1)]                                                  # (n, 2)
+        near = ((grid[None] - best[:, None]).abs() <= around_peak).all(-1)
+        logits = logits.masked_fill(~near, float("-inf"))
+    return logits.softmax(-1) @ grid, peak
 
 
 def sample_descriptors(fmap: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
@@ -165,11 +172,13 @@ class FineMatcher:
     smallest forward-backward error (the first candidate, e.g. the direct match from the
     query frame, wins ties within `tolerance` samples, so that it is not left for a chain
     that drifts), then (with `recentre`) reads once more in a small window re-centred on it,
-    which costs a second, smaller CNN pass and removes the bias of an off-centre window."""
+    which costs a second, smaller CNN pass and removes the bias of an off-centre window;
+    that read's soft-argmax keeps the samples within `final_radius` of its peak (None: all)."""
 
-    def __init__(self, net: FineNet, back_radius: int = 4, tolerance: float = 1.0, recentre: bool = True):
+    def __init__(self, net: FineNet, back_radius: int = 4, tolerance: float = 1.0, recentre: bool = True,
+                 final_radius: int | None = 1):
         self.net = net.eval()
-        self.recentre = recentre
+        self.recentre, self.final_radius = recentre, final_radius
         self.radius = net.config.radius
         self.back_radius = back_radius
         self.tolerance = tolerance
@@ -225,7 +234,7 @@ class FineMatcher:
         if self.recentre:                                                # read again, window centred on xy
             centre = xy
             fmap = self.features(frame, centre, self.back_radius)
-            off, peak = window_readout(desc, fmap, self.net.scale)
+            off, peak = window_readout(desc, fmap, self.net.scale, self.final_radius)
         else:                                                            # the window of the first read, cut
             shift = torch.stack(xys)[chosen, ar] - guess                  # around the nearest sample
             cell = torch.round(shift / step).clamp(-self.radius + self.back_radius, self.radius - self.back_radius)

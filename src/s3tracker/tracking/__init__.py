@@ -40,9 +40,9 @@ TRACKERS: dict[str, Callable[..., Tracker]] = {
     "lk": LKTracker,
     "dis": DISTracker,
     # the model: full (coarse + fine + refinement, visibility, rollback), and ablations:
-    # s3-learned has no classical refinement, s3-coarse is the global matcher alone
+    # s3-lk adds the optional Lucas-Kanade polish, s3-coarse is the global matcher alone
     "s3": LazyFactory("s3tracker.tracking.s3", "S3Tracker"),
-    "s3-learned": LazyFactory("s3tracker.tracking.s3", "S3Tracker", refine=False),
+    "s3-lk": LazyFactory("s3tracker.tracking.s3", "S3Tracker", refine=True),
     "s3-novis": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False),
     "s3-coarse": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False, refine=False, fine=False),
 }

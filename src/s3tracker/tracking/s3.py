@@ -2,17 +2,23 @@
 
 Every frame is resized to the model's working size and encoded once (CNN + positions).
 Each new frame forms a pair with the previous one, and each point moves by the
-random-walk flow at its position (`S3Tracker.flow_at`). Then, per point:
+random-walk flow at its position (`S3Tracker.flow_at`): the coarse match. Then, per point:
 
-1. Refinement (`refine`): the coarse match is refined at full resolution by a
-   photometric (Lucas-Kanade) fit of the image patch around the point, started from the
-   coarse match; no learned parameters, no labels. A refinement that moves the point by
-   more than `max_refine` nodes from the coarse match is rejected.
+1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
+   coarse match, learned local features of the full-resolution frame (2 px per sample at
+   1280 wide) are matched against two references of the point, its query frame (direct,
+   no drift) and its last visible frame (chained); the candidate with the smaller
+   forward-backward error wins (the direct one on ties), read once more in a window
+   re-centred on it. `references` = "direct" or "chain" keeps one of them. Positions are
+   never rounded to nodes or samples.
+   Optional classical polish (`refine`, off by default, on in `s3-lk`): a photometric
+   (Lucas-Kanade) fit of the patch around the point from the previous frame, rejected
+   when it moves the point by more than `max_refine` coarse nodes.
 2. Visibility (`visibility`), two signals, both required:
-   a. cycle check: the new position is tracked back to the previous frame (reverse walk,
-      then refinement); the point is hidden when the return misses its start by more than
-      `cycle_threshold` pixels *at the working resolution* (default 6 px, 3/4 of a node of
-      the small model: 24 px at 1280 wide, as its working size is 320 wide);
+   a. cycle check: with the fine stage, its forward-backward error must be at most
+      `fine_threshold` samples (2: 4 px at 1280 wide); without it, the new position is
+      tracked back to the previous frame by the reverse walk and must return within
+      `cycle_threshold` pixels at the working resolution (6 px: 24 px at 1280 wide);
    b. the visibility classifier (when its checkpoint is available): the point's query-
       frame patch (its appearance when it was asked for) against the patch at its new
       position, both sampled from the working-size frame as in training. A visible point
@@ -21,7 +27,8 @@ random-walk flow at its position (`S3Tracker.flow_at`). Then, per point:
       passing for the point.
 3. Rollback: a point judged hidden keeps an anchor, its last visible frame (encoding,
    grey image) and its position there. On later frames it is matched from the anchor
-   directly (anchor -> current frame, with the same cycle check and classifier), and it is
+   directly (anchor -> current frame by the coarse walk, then the fine stage from its
+   query-frame reference, with the same cycle check and classifier), and it is
    re-found at that match when the match passes both checks; chaining then resumes from
    the re-found position. While it stays hidden it is also chained (the chained track
    becomes visible again only at the stricter threshold), and the reported position is
@@ -76,7 +83,7 @@ class S3Tracker(Tracker):
     name = "s3"
 
     def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
-                 visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = True,
+                 visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = False,
                  radius: int = 1, logit_scale: float = 0.25, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
                  refind_threshold: float = 0.97, refind_every: int = 2, max_refine: float = 0.75,
                  max_anchors: int = 2, model: S3Net | None = None, fine: bool = True,

@@ -73,7 +73,7 @@ FINE_PANELS: list[Panel] = [
     ("cycle accuracy (train, < 0.5 samples)", [("cycle_acc", "cycle accuracy")], False),
     ("validation: learned fine stage alone, 1280x1024",
      [("val_fine_within_1px", "share within 1 px"), ("val_fine_within_2px", "share within 2 px"),
-      ("val_stir_delta_avg", "s3-learned tracker, STIR $\\delta_{avg}$")], False),
+      ("val_stir_delta_avg", "learned-only tracker, STIR $\\delta_{avg}$")], False),
 ]
 
 
