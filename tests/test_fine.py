@@ -8,8 +8,9 @@ import torch.nn.functional as F
 
 from conftest import texture
 from s3tracker.model.checkpoint import read_checkpoint
-from s3tracker.model.fine import (FineConfig, FineMatcher, FineNet, sample_descriptors, sample_patches,
+from s3tracker.model.fine import (FineConfig, FineMatcher, FineNet, sample_descriptors,
                                   window_readout)
+from s3tracker.model.visibility import extract_patches
 from s3tracker.tracking.s3 import DEFAULT_FINE, _packaged
 from s3tracker.train.local_cycle import local_cycle_loss, local_logits, local_views, valid_nodes
 from s3tracker.train.trainer import TrainOptions, train
@@ -26,7 +27,7 @@ def test_shapes_and_unit_descriptors():
 def test_patches_are_centred_on_their_points():
     frame = torch.zeros(1, 3, 40, 50)
     frame[0, :, 17, 23] = 1.0
-    p = sample_patches(frame, torch.tensor([[23.0, 17.0], [23.5, 17.0]]), 7, 1.0)
+    p = extract_patches(frame, torch.tensor([[23.0, 17.0], [23.5, 17.0]]), 7, 1.0)
     assert p.shape == (2, 3, 7, 7)
     assert p[0, 0, 3, 3] == 1.0 and p[0, 0].sum() == 1.0
     assert torch.isclose(p[1, 0, 3, 3], torch.tensor(0.5)) and torch.isclose(p[1, 0, 3, 2], torch.tensor(0.5))

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from s3tracker.errors import InputError
+from s3tracker.model.visibility import extract_patches
 
 KIND = "fine"
 
@@ -99,21 +100,6 @@ class FineNet(nn.Module):
     @property
     def scale(self) -> torch.Tensor:
         return self.log_scale.exp()
-
-
-def sample_patches(frame: torch.Tensor, centres: torch.Tensor, size: int, step: float) -> torch.Tensor:
-    """frame (1, 3, H, W) float in [0, 1]; centres (n, 2) x/y video pixels; size: S samples
-    per side; step: video pixels between samples -> (n, 3, S, S), bilinear, zeros outside the
-    frame. Sample (S // 2, S // 2) of each patch lies exactly on its centre."""
-    h, w = frame.shape[-2:]
-    n = centres.shape[0]
-    r = (torch.arange(size, dtype=torch.float32, device=frame.device) - size // 2) * step
-    yy, xx = torch.meshgrid(r, r, indexing="ij")
-    pix = centres[:, None, None, :].float() + torch.stack([xx, yy], -1)         # (n, S, S, 2)
-    norm = torch.stack([(2 * pix[..., 0] + 1) / w - 1, (2 * pix[..., 1] + 1) / h - 1], -1)
-    out = F.grid_sample(frame.expand(n, -1, -1, -1), norm, mode="bilinear", padding_mode="zeros",
-                        align_corners=False)
-    return out
 
 
 def window_readout(desc: torch.Tensor, fmap: torch.Tensor, scale: torch.Tensor, around_peak: int | None = None
@@ -192,7 +178,7 @@ class FineMatcher:
         """frame (1, 3, H, W) in [0, 1]; centres (n, 2) px -> (n, C, 2 radius + 1, 2 radius + 1)
         features of the windows centred on them."""
         s = 2 * radius + 1
-        patches = sample_patches(frame, centres, s + 2 * MARGIN, self.step(frame.shape[-1]))
+        patches = extract_patches(frame, centres, s + 2 * MARGIN, self.step(frame.shape[-1]))
         feats = self.net(patches.contiguous(memory_format=torch.channels_last))    # ~1.8x faster on CPU
         return feats[..., MARGIN:MARGIN + s, MARGIN:MARGIN + s].contiguous()
 
