@@ -11,7 +11,7 @@ from s3tracker.errors import InputError
 from s3tracker.model import S3Net
 from s3tracker.model.config import ModelConfig
 from s3tracker.tracking import make_tracker
-from s3tracker.tracking.s3 import S3Tracker, default_checkpoint
+from s3tracker.tracking.s3 import S3Options, S3Tracker, default_checkpoint
 
 from conftest import texture
 
@@ -19,9 +19,9 @@ TINY = ModelConfig("small", channels=(8, 8, 16), stride=8, dim=16, blocks=2, win
                    image_size=(64, 80))
 
 
-def tiny_tracker(**kw) -> S3Tracker:
+def tiny_tracker(**options) -> S3Tracker:
     torch.manual_seed(0)
-    return S3Tracker(model=S3Net(TINY), **kw)
+    return S3Tracker(model=S3Net(TINY), options=S3Options(**options))
 
 
 def shifting(frames: int, width: int = 160, height: int = 128, step: float = 2.0, occlude=None) -> np.ndarray:
@@ -90,7 +90,7 @@ def test_long_stream_keeps_memory_flat():
     sizes = []
     for t in range(1000):
         session.step(frames[int(rng.integers(4))])          # random jumps: points get lost and anchored
-        assert len(session.anchors) <= tracker.max_anchors
+        assert len(session.anchors) <= tracker.options.max_anchors
         if t % 10 == 9:
             sizes.append(held(session, stop=(S3Tracker,)))  # the session's own state: no weights
     first, second = np.array(sizes[:50]), np.array(sizes[50:])            # frames 0-499, 500-999
@@ -100,7 +100,7 @@ def test_long_stream_keeps_memory_flat():
 def _trained(**options) -> S3Tracker:
     """The packaged checkpoint (part of the installation: fail, never skip, without it)."""
     try:
-        return S3Tracker(checkpoint=default_checkpoint(), **options)
+        return S3Tracker(default_checkpoint(), options=S3Options(**options))
     except Exception as exc:
         pytest.fail(f"default checkpoint unavailable: {exc}")
 
@@ -136,3 +136,34 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
 def test_bad_rollback_options_are_refused(options):
     with pytest.raises(InputError):
         make_tracker("s3", **options)
+
+
+def test_options_are_keyword_only_frozen_and_checked():
+    with pytest.raises(TypeError):
+        S3Tracker.load(default_checkpoint(), "cpu")            # the device can no longer pass for a path
+    with pytest.raises(TypeError):
+        S3Tracker(default_checkpoint(), "cpu")
+    options = S3Options(refine=True)
+    with pytest.raises(AttributeError):
+        options.refine = False                                  # frozen
+    with pytest.raises(InputError):
+        S3Options(references="sideways")
+    with pytest.raises(InputError):
+        make_tracker("s3", no_such_option=1)
+    assert make_tracker("s3-lk", fine=False).options == S3Options(refine=True, fine=False)
+
+
+def test_refinement_takes_its_lucas_kanade_settings_from_the_options():
+    from s3tracker.tracking.classical import LKSettings
+    from s3tracker.tracking.s3 import REFINE_LK
+
+    frames = shifting(4)
+    q = np.array([[0, 40, 40], [0, 90, 60]], np.float64)
+    base = tiny_tracker(visibility=False, fine=False, refine=True).track(frames, q).tracks
+    same = tiny_tracker(visibility=False, fine=False, refine=True, lk=REFINE_LK).track(frames, q).tracks
+    np.testing.assert_array_equal(base, same)
+    other = tiny_tracker(visibility=False, fine=False, refine=True,
+                         lk=LKSettings(win_size=5, max_level=0, max_iter=1, eps=1.0)).track(frames, q).tracks
+    assert not np.array_equal(base, other)
+    with pytest.raises(InputError):
+        LKSettings(win_size=1)

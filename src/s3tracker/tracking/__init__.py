@@ -41,10 +41,11 @@ TRACKERS: dict[str, Callable[..., Tracker]] = {
     "dis": DISTracker,
     # the model: full (coarse + fine + refinement, visibility, rollback), and ablations:
     # s3-lk adds the optional Lucas-Kanade polish, s3-coarse is the global matcher alone
-    "s3": LazyFactory("s3tracker.tracking.s3", "S3Tracker"),
-    "s3-lk": LazyFactory("s3tracker.tracking.s3", "S3Tracker", refine=True),
-    "s3-novis": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False),
-    "s3-coarse": LazyFactory("s3tracker.tracking.s3", "S3Tracker", visibility=False, refine=False, fine=False),
+    # (s3.build: S3Tracker.load's keywords and S3Options' fields, flat)
+    "s3": LazyFactory("s3tracker.tracking.s3", "build"),
+    "s3-lk": LazyFactory("s3tracker.tracking.s3", "build", refine=True),
+    "s3-novis": LazyFactory("s3tracker.tracking.s3", "build", visibility=False),
+    "s3-coarse": LazyFactory("s3tracker.tracking.s3", "build", visibility=False, refine=False, fine=False),
 }
 
 

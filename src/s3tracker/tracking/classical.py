@@ -23,6 +23,8 @@ it; LK's texture test (`min_eig_threshold`) catches that case.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import cv2
 
@@ -87,6 +89,35 @@ class _FlowSession(OnlineSession):
         self.visible[idx] = ok & (fb_err <= self.fb_threshold) & inside(new_xy, w, h)
 
 
+@dataclass(frozen=True)
+class LKSettings:
+    """The settings of one pyramidal Lucas-Kanade solve (`cv2.calcOpticalFlowPyrLK`), shared by
+    `LKTracker` and the s3 tracker's optional refinement: win_size (px, square window side),
+    max_level (pyramid levels above the frame, 0 = the frame only), the stopping criteria
+    max_iter (iterations per level) and eps (px of update), min_eig_threshold (a window whose
+    gradient matrix has a smaller minimum eigenvalue fails: no texture)."""
+
+    win_size: int = 21
+    max_level: int = 4
+    max_iter: int = 30
+    eps: float = 0.01
+    min_eig_threshold: float = 1e-4
+
+    def __post_init__(self):
+        if int(self.win_size) < 3:
+            raise InputError(f"tracker option win_size must be at least 3, got {self.win_size}")
+        if int(self.max_level) < 0 or int(self.max_iter) < 1:
+            raise InputError("tracker options max_level >= 0 and max_iter >= 1 are required")
+        _check_positive("eps", self.eps)
+
+    def cv_kwargs(self) -> dict:
+        """Keyword arguments for `cv2.calcOpticalFlowPyrLK`."""
+        win = int(self.win_size)
+        return dict(winSize=(win, win), maxLevel=int(self.max_level),
+                    criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(self.max_iter), float(self.eps)),
+                    minEigThreshold=float(self.min_eig_threshold))
+
+
 # --------------------------------------------------------------------------- zero
 
 
@@ -126,8 +157,7 @@ class LKSession(_FlowSession):
         cur = self._gray(frame)
         idx = np.flatnonzero(self.started)
         p0 = np.clip(self.xy[idx], -1e6, 1e6).reshape(-1, 1, 2).astype(np.float32)
-        kw = dict(winSize=self.cfg.win_size, maxLevel=self.cfg.max_level, criteria=self.cfg.criteria,
-                  minEigThreshold=self.cfg.min_eig_threshold)
+        kw = self.cfg.lk.cv_kwargs()
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(self._prev, cur, p0, None, **kw)
         p0r, st0, _ = cv2.calcOpticalFlowPyrLK(cur, self._prev, p1, None, **kw)
         p1 = p1.reshape(-1, 2)
@@ -159,16 +189,7 @@ class LKTracker(Tracker):
     def __init__(self, win_size: int = 21, max_level: int = 4, max_iter: int = 30, eps: float = 0.01,
                  min_eig_threshold: float = 1e-4, fb_threshold: float | None = None,
                  fb_px_per_640: float = 1.0, reject_factor: float = 3.0):
-        win = int(win_size)
-        if win < 3:
-            raise InputError(f"tracker option win_size must be at least 3, got {win_size}")
-        if int(max_level) < 0 or int(max_iter) < 1:
-            raise InputError("tracker options max_level >= 0 and max_iter >= 1 are required")
-        self.win_size = (win, win)
-        self.max_level = int(max_level)
-        self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(max_iter),
-                         _check_positive("eps", eps))
-        self.min_eig_threshold = float(min_eig_threshold)
+        self.lk = LKSettings(win_size, max_level, max_iter, eps, min_eig_threshold)
         self.fb_threshold = None if fb_threshold is None else _check_positive("fb_threshold", fb_threshold)
         self.fb_px_per_640 = _check_positive("fb_px_per_640", fb_px_per_640)
         self.reject_factor = _check_positive("reject_factor", reject_factor)

@@ -45,6 +45,7 @@ The defaults were chosen on validation clips (seeds 900-905 at 1280x1024,
 
 from __future__ import annotations
 
+from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
 
@@ -57,7 +58,7 @@ from s3tracker.model.checkpoint import load_model
 from s3tracker.model.matching import affinity_logits, windowed_soft_argmax
 from s3tracker.model.network import S3Net
 from s3tracker.tracking.base import OnlineSession, Tracker, inside
-from s3tracker.tracking.classical import to_gray
+from s3tracker.tracking.classical import LKSettings, to_gray
 
 DEFAULT_CHECKPOINT = "s3_small.safetensors"
 DEFAULT_VISIBILITY = "visibility.safetensors"
@@ -77,41 +78,82 @@ def default_checkpoint() -> Path:
     return path
 
 
+REFINE_LK = LKSettings(win_size=21, max_level=1, max_iter=20, eps=0.03)
+"""The refinement's Lucas-Kanade solve: one pyramid level (the coarse match is already within
+a node), at most 20 iterations or 0.03 px, started from the coarse match."""
+
+
+@dataclass(frozen=True)
+class S3Options:
+    """The s3 tracker's settings (the module docstring says what each part does).
+
+    Parts: visibility (cycle check + classifier + rollback), fine (the fine stage, when its
+    checkpoint exists), refine (the Lucas-Kanade polish, settings `lk`).
+    Coarse read-out: radius (nodes of the soft-argmax window), logit_scale.
+    Fine stage: references ("both", "direct", "chain"), fine_threshold (forward-backward
+    samples), recentre (read once more around the winner).
+    Refinement: max_refine (coarse nodes a refined point may move from its coarse match), lk.
+    Visibility: cycle_threshold (working-resolution px, without the fine stage),
+    classifier_threshold (a visible point is lost below it), refind_threshold (a hidden point
+    is visible again at it). Rollback: refind_every (frames between re-finding tries per
+    anchor, >= 1), max_anchors (anchor frames kept, >= 0)."""
+
+    visibility: bool = True
+    fine: bool = True
+    refine: bool = False
+    radius: int = 1
+    logit_scale: float = 0.25
+    references: str = "both"
+    fine_threshold: float = 2.0
+    recentre: bool = True
+    max_refine: float = 0.75
+    lk: LKSettings = REFINE_LK
+    cycle_threshold: float = 6.0
+    classifier_threshold: float = 0.5
+    refind_threshold: float = 0.97
+    refind_every: int = 2
+    max_anchors: int = 2
+
+    def __post_init__(self):
+        if self.refind_every < 1 or self.max_anchors < 0:
+            raise InputError("refind_every must be at least 1 and max_anchors at least 0")
+        if self.references not in REFERENCES:
+            raise InputError(f"references must be one of {', '.join(REFERENCES)}, got {self.references!r}")
+        if not isinstance(self.lk, LKSettings):
+            raise InputError(f"lk must be an LKSettings, got {type(self.lk).__name__}")
+
+
 class S3Tracker(Tracker):
-    """The model tracker. `S3Tracker.load()` takes the packaged checkpoints."""
+    """The model tracker. Everything after the checkpoint is keyword-only:
+
+        S3Tracker.load(device="cuda", options=S3Options(refine=True))
+
+    checkpoint: the coarse network (default: the packaged one); visibility_checkpoint,
+    fine_checkpoint: the classifier and the fine stage (default: the packaged ones where
+    installed); model, fine_net: networks already in memory instead of the checkpoints."""
 
     name = "s3"
 
-    def __init__(self, checkpoint: str | Path | None = None, device: str = "cpu",
-                 visibility_checkpoint: str | Path | None = None, visibility: bool = True, refine: bool = False,
-                 radius: int = 1, logit_scale: float = 0.25, cycle_threshold: float = 6.0, classifier_threshold: float = 0.5,
-                 refind_threshold: float = 0.97, refind_every: int = 2, max_refine: float = 0.75,
-                 max_anchors: int = 2, model: S3Net | None = None, fine: bool = True,
-                 fine_checkpoint: str | Path | None = None, references: str = "both",
-                 fine_threshold: float = 2.0, recentre: bool = True, fine_net=None):
+    def __init__(self, checkpoint: str | Path | None = None, *, device: str = "cpu",
+                 visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
+                 options: S3Options = S3Options(), model: S3Net | None = None, fine_net=None):
+        if not isinstance(options, S3Options):
+            raise InputError(f"options must be an S3Options, got {type(options).__name__}")
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError("--device cuda asked for, but torch sees no CUDA device")
-        if refind_every < 1 or max_anchors < 0:
-            raise InputError("refind_every must be at least 1 and max_anchors at least 0")
-        if references not in REFERENCES:
-            raise InputError(f"references must be one of {', '.join(REFERENCES)}, got {references!r}")
+        self.options = options
         self.device = torch.device(device)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
-        self.visibility, self.refine = visibility, refine
-        self.radius, self.logit_scale, self.cycle_threshold = radius, logit_scale, cycle_threshold
-        self.classifier_threshold, self.refind_threshold = classifier_threshold, refind_threshold
-        self.max_refine, self.max_anchors, self.refind_every = max_refine, max_anchors, refind_every
-        self.references, self.fine_threshold = references, fine_threshold
         self.fine = None
-        if fine:
+        if options.fine:
             from s3tracker.model.fine import FineMatcher, load_fine
 
             if fine_net is None and (fine_checkpoint is not None or _packaged(DEFAULT_FINE).is_file()):
                 fine_net = load_fine(fine_checkpoint or _packaged(DEFAULT_FINE), self.device)
             if fine_net is not None:
-                self.fine = FineMatcher(fine_net, recentre=recentre)
+                self.fine = FineMatcher(fine_net, recentre=options.recentre)
         self.classifier = None
-        if visibility:
+        if options.visibility:
             path = visibility_checkpoint or _packaged(DEFAULT_VISIBILITY)
             if visibility_checkpoint is not None or Path(path).is_file():
                 from s3tracker.model.visibility import load_visibility
@@ -119,10 +161,13 @@ class S3Tracker(Tracker):
                 self.classifier = load_visibility(path, self.device)
 
     @classmethod
-    def load(cls, checkpoint: str | Path | None = None, visibility_checkpoint: str | Path | None = None,
-             device: str = "cpu", **options) -> "S3Tracker":
-        """The packaged checkpoints by default, or the given paths."""
-        return cls(checkpoint, device, visibility_checkpoint, **options)
+    def load(cls, checkpoint: str | Path | None = None, *, device: str = "cpu",
+             visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
+             options: S3Options = S3Options()) -> "S3Tracker":
+        """From checkpoint files only (the packaged ones by default); the same keywords as
+        `S3Tracker(...)`, less the in-memory networks."""
+        return cls(checkpoint, device=device, visibility_checkpoint=visibility_checkpoint,
+                   fine_checkpoint=fine_checkpoint, options=options)
 
     def online(self, queries: np.ndarray) -> "S3Session":
         return S3Session(self, queries)
@@ -145,17 +190,31 @@ class S3Tracker(Tracker):
         nodes = np.concatenate([(y0 + dy) * w + (x0 + dx) for dx, dy in corners])          # (4n,)
         weights = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])  # (4, n)
         rows = g0.flatten(2)[0, :, torch.from_numpy(nodes).to(g0.device)].T                 # (4n, d)
-        target = windowed_soft_argmax(affinity_logits(rows[None], g1) * self.logit_scale, h, w, self.radius)[0]
+        target = windowed_soft_argmax(affinity_logits(rows[None], g1) * self.options.logit_scale, h, w, self.options.radius)[0]
         node_xy = torch.from_numpy(np.stack([nodes % w, nodes // w], 1)).to(target)
         flow = (target - node_xy).float().cpu().numpy().reshape(4, -1, 2)                   # grid units
         disp = (flow * weights[:, :, None]).sum(0)
         return (disp * np.array([width / w, height / h])).astype(np.float32)
 
 
+
+def build(checkpoint: str | Path | None = None, *, device: str = "cpu",
+          visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
+          **options) -> S3Tracker:
+    """The registry's (and `make_tracker`'s) flat form: `S3Tracker.load`'s keywords plus any
+    `S3Options` field as a keyword (`build(refine=True, max_anchors=0)`); `InputError` for a
+    keyword that is neither."""
+    unknown = sorted(set(options) - {f.name for f in fields(S3Options)})
+    if unknown:
+        raise InputError(f"the s3 trackers do not take these options: {unknown}")
+    return S3Tracker.load(checkpoint, device=device, visibility_checkpoint=visibility_checkpoint,
+                          fine_checkpoint=fine_checkpoint, options=S3Options(**options))
+
+
 class S3Session(OnlineSession):
     def __init__(self, tracker: S3Tracker, queries: np.ndarray):
         super().__init__(queries)
-        self.tk = tracker
+        self.tk, self.opt = tracker, tracker.options
         n = len(self.queries)
         self.prev: torch.Tensor | None = None          # (1, d, h, w) encoding of the previous frame
         self.prev_gray: np.ndarray | None = None       # (H, W) uint8, for refinement
@@ -191,16 +250,15 @@ class S3Session(OnlineSession):
         """Photometric refinement of coarse matches (n, 2) of points xy0 (n, 2) from gray0 to
         gray1 -> positions (n, 2); where the fit fails or moves more than `max_refine` nodes
         from the coarse match, the coarse match is kept."""
-        if not self.tk.refine or len(xy0) == 0:
+        if not self.opt.refine or len(xy0) == 0:
             return coarse
         p0 = np.ascontiguousarray(xy0, np.float32).reshape(-1, 1, 2)
         p1 = np.ascontiguousarray(coarse, np.float32).reshape(-1, 1, 2).copy()
         with self.timer("refinement"):
-            p1, status, _ = cv2.calcOpticalFlowPyrLK(
-                gray0, gray1, p0, p1, winSize=(21, 21), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03))
+            p1, status, _ = cv2.calcOpticalFlowPyrLK(gray0, gray1, p0, p1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                                     **self.opt.lk.cv_kwargs())
         p1 = p1.reshape(-1, 2)
-        limit = self.tk.max_refine * self.tk.model.config.stride / self._work_scale()
+        limit = self.opt.max_refine * self.tk.model.config.stride / self._work_scale()
         ok = (status.reshape(-1) == 1) & np.isfinite(p1).all(1) & (np.linalg.norm(p1 - coarse, axis=1) <= limit)
         return np.where(ok[:, None], p1, coarse).astype(np.float32)
 
@@ -212,9 +270,9 @@ class S3Session(OnlineSession):
         frame (in `_advance`), from `self.new_ref`."""
         t = torch.from_numpy(idx).to(self.tk.device)
         refs = []
-        if self.tk.references in ("both", "direct") or not chained:
+        if self.opt.references in ("both", "direct") or not chained:
             refs.append(self.qref.select(t))
-        if chained and self.tk.references in ("both", "chain"):
+        if chained and self.opt.references in ("both", "chain"):
             refs.append(self.cref.select(t))
         with self.timer("fine"):
             xy, fb, _, _, self.new_ref = self.tk.fine.match(refs, self.frame, torch.from_numpy(guess).to(self.tk.device))
@@ -237,14 +295,14 @@ class S3Session(OnlineSession):
         new = self._refine(gray0, gray1, start, coarse)
         ok = inside(new, self.width, self.height)
         prob = np.ones(len(new), np.float32)
-        if not self.tk.visibility:
+        if not self.opt.visibility:
             return new, ok, prob
         with self.timer("visibility"):
             if fb is not None:
-                ok &= fb <= self.tk.fine_threshold * self.tk.fine.step(self.width)
+                ok &= fb <= self.opt.fine_threshold * self.tk.fine.step(self.width)
             else:
                 back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
-                ok &= np.linalg.norm(back - start, axis=1) * self._work_scale() <= self.tk.cycle_threshold
+                ok &= np.linalg.norm(back - start, axis=1) * self._work_scale() <= self.opt.cycle_threshold
             if self.tk.classifier is not None and len(idx):
                 prob = self._classify(idx, new)
         return new, ok, prob
@@ -302,25 +360,25 @@ class S3Session(OnlineSession):
         was_visible = self.visible[idx]
         # hysteresis: a visible point is lost below classifier_threshold; a hidden one is
         # visible again at refind_threshold (here on its chained track, below from its anchor)
-        visible = ok & (prob >= np.where(was_visible, self.tk.classifier_threshold, self.tk.refind_threshold))
+        visible = ok & (prob >= np.where(was_visible, self.opt.classifier_threshold, self.opt.refind_threshold))
         self.xy[idx], self.visible[idx] = new, visible
         if self.tk.fine is not None and len(idx):
             keep = torch.from_numpy(np.flatnonzero(visible)).to(self.tk.device)
             self.cref.update(torch.from_numpy(idx).to(self.tk.device)[keep], self.new_ref.select(keep))
-        if self.tk.visibility:
+        if self.opt.visibility:
             lost = was_visible & ~visible
             if lost.any():
                 self.anchors[self.t - 1] = (self.prev, self.prev_gray)
                 self.anchor_t[idx[lost]], self.anchor_xy[idx[lost]] = self.t - 1, old[lost]
             self.anchor_t[idx[~was_visible & visible]] = -1       # visible again on its chained track
-        due = {int(a) for a in self.anchor_t if 0 <= a < self.t - 1 and (self.t - a) % self.tk.refind_every == 0}
+        due = {int(a) for a in self.anchor_t if 0 <= a < self.t - 1 and (self.t - a) % self.opt.refind_every == 0}
         for a in sorted(due):                                     # re-find hidden points from their anchors
             hid = np.flatnonzero(self.anchor_t == a)
             enc, a_gray = self.anchors[a]
             with self.timer("rollback transformer"):
                 g_a, g_c = self.tk.model.pair(enc, cur)
             a_new, a_ok, a_prob = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
-            sure = a_ok & (a_prob >= self.tk.refind_threshold)
+            sure = a_ok & (a_prob >= self.opt.refind_threshold)
             self.xy[hid[sure]], self.visible[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], True, -1
             if self.tk.fine is not None and sure.any():
                 keep = torch.from_numpy(np.flatnonzero(sure)).to(self.tk.device)
@@ -333,7 +391,7 @@ class S3Session(OnlineSession):
         for a in list(self.anchors):
             if a not in used:
                 del self.anchors[a]
-        while len(self.anchors) > self.tk.max_anchors:
+        while len(self.anchors) > self.opt.max_anchors:
             oldest = min(self.anchors)
             self.anchor_t[self.anchor_t == oldest] = -1       # chained only, still hidden
             del self.anchors[oldest]

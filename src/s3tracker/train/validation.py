@@ -15,7 +15,7 @@ from s3tracker.data.synthetic import render_clip
 from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
 from s3tracker.model.fine import FineMatcher, FineNet
 from s3tracker.model.network import S3Net
-from s3tracker.tracking.s3 import S3Tracker
+from s3tracker.tracking.s3 import S3Options, S3Tracker
 
 VAL_SEED = VALIDATION.start
 MAX_VAL_CLIPS = len(VALIDATION)
@@ -29,7 +29,8 @@ class Validator:
     @torch.no_grad()
     def __call__(self, net: S3Net) -> dict[str, float]:
         net.eval()
-        tracker = S3Tracker(model=net, device=str(next(net.parameters()).device), visibility=False, refine=False)
+        tracker = S3Tracker(model=net, device=str(next(net.parameters()).device),
+                            options=S3Options(visibility=False, refine=False))
         per_clip, dists = [], []
         for clip in self.clips:
             res = tracker.track(clip.frames, clip.queries)
@@ -71,7 +72,8 @@ class FineValidator:
                 xy, _, _, _, _ = matcher.match([ref], frames[t:t + 1], truth + torch.from_numpy(noise[t]).float())
                 errors.append((xy - truth).norm(dim=1)[vis])
         err = torch.cat(errors)
-        tracker = S3Tracker(device=str(next(net.parameters()).device), visibility=False, refine=False, fine_net=net)
+        tracker = S3Tracker(device=str(next(net.parameters()).device), fine_net=net,
+                            options=S3Options(visibility=False, refine=False))
         dists = []
         for clip in self.clips:
             res = tracker.track(clip.frames, clip.queries)
