@@ -123,7 +123,7 @@ def cmd_make_data(args: argparse.Namespace) -> int:
 
     width, height = args.size
     seqs = make_dataset(args.out, clips=args.clips, frames=args.frames, width=width, height=height,
-                        seed=args.seed, points=args.points)
+                        seed=args.seed, points=args.points, stereo=args.stereo)
     print(f"wrote {len(seqs)} clips under {args.out}")
     return 0
 
@@ -225,6 +225,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--size", type=parse_size, default=(1280, 1024), help="WxH (default 1280x1024)")
     m.add_argument("--seed", type=_count(0), default=1000, help=f"first seed; {seeds.RANGES}")
     m.add_argument("--points", type=_count(1), default=48, help="query points per clip")
+    m.add_argument("--stereo", action="store_true", help="tissue with depth (40-120 mm), a rectified right camera, "
+                                                         "STIR's calib.json and exact 3-D ground truth (mm)")
     m.set_defaults(func=cmd_make_data)
 
     r = sub.add_parser("train", help="self-supervised training by contrastive random walks")

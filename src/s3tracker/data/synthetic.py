@@ -20,6 +20,14 @@ centred exactly on the integer start point / the rounded end point of the points
 at the last frame), `left|right/seq00/<id>_icgstart.png|_icgend.png` ("infrared" frames)
 and `left/seq00/groundtruth.npz` (`queries` (N, 3) float32 (t, x, y), `tracks` (T, N, 2)
 float32 px, `visible` (T, N) bool, `end_points` (M, 2) int32 = the end blob centres).
+
+With `stereo` (`make-data --stereo`, `s3tracker.data.synthetic_stereo`), the tissue has a
+real depth and the right view is its geometric second view: `calib.json` is in STIR's
+format (`leftcameramat`, `rightcameramat`, distortion, `rotation`, `translation` in metres;
+see `s3tracker.data.stereo`), the right masks hold the right-view blobs of the points
+visible there, and groundtruth.npz adds `points_3d` (T, N, 3) float32 mm in the left camera
+frame, `tracks_right` (T, N, 2) float32 px, `visible_right` (T, N) bool, `start_points_3d`
+(N, 3) and `end_points_3d` (M, 3) float32 mm (exact, of the left blob centres).
 """
 
 from __future__ import annotations
@@ -142,14 +150,49 @@ def _calib(scene: Scene) -> dict:
             "fps": FPS, "rectified": True, "depth_mm": scene.depth_mm, "synthetic": True, "seed": scene.seed}
 
 
+def _scene(seed: int, frames: int, width: int, height: int, nuisances: Collection[str] = NUISANCES,
+           stereo: bool = False) -> Scene:
+    if not stereo:
+        return Scene(seed, frames, width, height, nuisances)
+    from s3tracker.data.synthetic_stereo import StereoScene
+
+    return StereoScene(seed, frames, width, height, nuisances)
+
+
+def _stereo_calib(scene) -> dict:
+    """STIR's calib.json for a `StereoScene` (translation in metres), plus the clip's facts."""
+    from s3tracker.data.stereo import StereoCalibration
+
+    k = np.array([[scene.focal, 0.0, scene.cx], [0.0, scene.focal, scene.cy], [0.0, 0.0, 1.0]])
+    cal = StereoCalibration(k, k, np.zeros(5), np.zeros(5), np.eye(3), np.array([-scene.baseline_mm, 0.0, 0.0]),
+                            scene.W, scene.H)
+    return dict(cal.to_stir_json(), fps=FPS, synthetic=True, seed=scene.seed, baseline_mm=scene.baseline_mm)
+
+
+def _stereo_truth(scene, tracks: np.ndarray, end: np.ndarray, start: np.ndarray) -> dict:
+    """Exact stereo ground truth of a `StereoScene` for tracks (T, N, 2) and the blob centres."""
+    T = len(tracks)
+    pts = np.stack([scene.points_3d(t, tracks[t]) for t in range(T)])
+    right = np.stack([scene.right_of(t, tracks[t]) for t in range(T)])
+    r = np.floor(right + 0.5)
+    inside = (r[..., 0] >= 0) & (r[..., 0] <= scene.W - 1) & (r[..., 1] >= 0) & (r[..., 1] <= scene.H - 1)
+    occ = np.stack([scene.occluded_right(t, right[t]) for t in range(T)])
+    return {"points_3d": pts.astype(np.float32), "tracks_right": right.astype(np.float32),
+            "visible_right": inside & ~occ,
+            "start_points_3d": scene.points_3d(0, start).astype(np.float32).reshape(-1, 3),
+            "end_points_3d": scene.points_3d(T - 1, end).astype(np.float32).reshape(-1, 3)}
+
+
 def render_clip(seed: int, frames: int, width: int, height: int, points: int = 48,
-                nuisances: bool | Collection[str] = True, crf: int | None = None) -> SyntheticClip:
+                nuisances: bool | Collection[str] = True, crf: int | None = None,
+                stereo: bool = False) -> SyntheticClip:
     """Render a clip in memory. `nuisances`: True (all), False (none: plain albedo under the
     exact motion), or the names to switch on, from `NUISANCES` ("lighting", "specular",
     "smoke", "vignetting", "flicker", "instruments", "shadows", "noise"). `crf`: if given
     (and the size is even), both views go through H.264 at that quality, as on disk.
-    Geometry, texture and queries depend on the seed only."""
-    scene = Scene(seed, frames, width, height, _nuisance_set(nuisances))
+    Geometry, texture and queries depend on the seed only. `stereo`: the scene with depth
+    (`StereoScene`; `clip.scene.points_3d`, `right_of`, `occluded_right` give its truth)."""
+    scene = _scene(seed, frames, width, height, _nuisance_set(nuisances), stereo)
     q, tracks, res = _ground_truth(scene, points)
     left = np.empty((frames, height, width, 3), np.uint8)
     right = np.empty_like(left)
@@ -161,7 +204,7 @@ def render_clip(seed: int, frames: int, width: int, height: int, points: int = 4
         left, right = _h264(left, crf), _h264(right, crf)
     queries = np.concatenate([np.zeros((len(q), 1)), q], axis=1).astype(np.float32)
     return SyntheticClip(seed, left, right, queries, tracks.astype(np.float32), _visibility(scene, tracks),
-                         masks, res, _calib(scene), scene)
+                         masks, res, _stereo_calib(scene) if stereo else _calib(scene), scene)
 
 
 def _h264(frames: np.ndarray, crf: int) -> np.ndarray:
@@ -209,12 +252,13 @@ def _write_view(seq: Path, cid: str, start: np.ndarray, end: np.ndarray, first: 
         cv2.imwrite(str(seq / f"{cid}_icg{name}.png"), _infrared(frame, seg))
 
 
-def _write_clip(out: Path, seed: int, frames: int, width: int, height: int, points: int, crf: int, bar) -> Path:
+def _write_clip(out: Path, seed: int, frames: int, width: int, height: int, points: int, crf: int, bar,
+                stereo: bool = False) -> Path:
     cid = clip_id(seed)
     final, tmp = out / cid, out / f".tmp_{cid}_{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        scene = Scene(seed, frames, width, height)
+        scene = _scene(seed, frames, width, height, stereo=stereo)
         q, tracks, _ = _ground_truth(scene, points)
         name = f"0ms-{round(1000 * (frames - 1) / FPS)}ms-visible.mp4"
         seqs = {v: tmp / v / "seq00" for v in ("left", "right")}
@@ -239,14 +283,24 @@ def _write_clip(out: Path, seed: int, frames: int, width: int, height: int, poin
         end_all = np.floor(tracks[-1][visible[-1]] + 0.5).astype(np.int64)
         end = end_all[_separated(end_all, width, height, r)]
         _write_view(seqs["left"], cid, start, end, ends["first"][0], ends["last"][0], r)
-        rs = np.floor(scene.left_to_right(0, start) + 0.5).astype(np.int64)
-        re = np.floor(scene.left_to_right(frames - 1, end) + 0.5).astype(np.int64) if len(end) else end
+        extra = {}
+        if stereo:
+            extra = _stereo_truth(scene, tracks, end, start)
+            seen_s = ~scene.occluded_right(0, scene.right_of(0, start))
+            seen_e = ~scene.occluded_right(frames - 1, scene.right_of(frames - 1, end)) if len(end) else np.zeros(0, bool)
+            rs = np.floor(scene.right_of(0, start[seen_s]) + 0.5).astype(np.int64)
+            re = (np.floor(scene.right_of(frames - 1, end[seen_e]) + 0.5).astype(np.int64) if seen_e.any()
+                  else np.zeros((0, 2), np.int64))
+        else:
+            rs = np.floor(scene.left_to_right(0, start) + 0.5).astype(np.int64)
+            re = np.floor(scene.left_to_right(frames - 1, end) + 0.5).astype(np.int64) if len(end) else end
         _write_view(seqs["right"], cid, rs[_separated(rs, width, height, r)], re[_separated(re, width, height, r)],
                     ends["first"][1], ends["last"][1], r)
         queries = np.concatenate([np.zeros((len(q), 1)), q], axis=1).astype(np.float32)
         np.savez(seqs["left"] / "groundtruth.npz", queries=queries, tracks=tracks.astype(np.float32),
-                 visible=visible, end_points=end.astype(np.int32))
-        (tmp / "calib.json").write_text(json.dumps(dict(_calib(scene), crf=crf), indent=1))
+                 visible=visible, end_points=end.astype(np.int32), **extra)
+        calib = _stereo_calib(scene) if stereo else _calib(scene)
+        (tmp / "calib.json").write_text(json.dumps(dict(calib, crf=crf), indent=1))
         if final.exists():
             old = out / f".old_{cid}_{os.getpid()}"
             os.replace(final, old)
@@ -260,12 +314,13 @@ def _write_clip(out: Path, seed: int, frames: int, width: int, height: int, poin
 
 
 def make_dataset(out: str | Path, clips: int, frames: int, width: int, height: int, seed: int,
-                 points: int = 48, progress: bool = True) -> list[Path]:
+                 points: int = 48, progress: bool = True, stereo: bool = False) -> list[Path]:
     """Write `clips` synthetic STIR-layout clips under `out` (clip i uses seed `seed + i`;
     the ranges of `s3tracker.data.seeds`: training < 900, validation 900-999, evaluation
     >= 1000, and a warning when the clips cross from one into another) and return their left
     sequence folders `out/synth_<seed:05d>/left/seq00`. Each clip is built in a hidden
-    temporary folder and renamed into place when complete. Sizes in pixels; 25 fps."""
+    temporary folder and renamed into place when complete. Sizes in pixels; 25 fps.
+    `stereo`: tissue with depth, a geometric right view, STIR's calib.json and 3-D truth."""
     if clips < 1 or frames < 2:
         raise InputError(f"need at least 1 clip of at least 2 frames, got {clips} clips of {frames} frames")
     if width < 64 or height < 64 or width % 2 or height % 2:
@@ -290,7 +345,7 @@ def make_dataset(out: str | Path, clips: int, frames: int, width: int, height: i
         paths = []
         for i in range(clips):
             crf = int(np.random.default_rng([seed + i, 7]).integers(23, 29))
-            paths.append(_write_clip(out, seed + i, frames, width, height, points, crf, bar))
+            paths.append(_write_clip(out, seed + i, frames, width, height, points, crf, bar, stereo))
         return paths
     finally:
         if bar is not None:

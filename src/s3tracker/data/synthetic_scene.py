@@ -401,7 +401,7 @@ class Scene:
         self.inv_depth = self.inverse_depth(xs[None, :], ys[:, None]).astype(_F32)
         zooms = [self.cam.zoom(t) for t in range(self.T)]
         self.fbz = [self.focal * self.baseline_mm * zm for zm in zooms]  # disparity = fbz * inv_depth
-        pad = int(math.ceil(max(self.fbz) * float(self.inv_depth.max()))) + 2
+        pad = self._right_pad()
         self.xs_ext, self.ys, self.xs = np.arange(W + pad, dtype=_F32), ys, xs
         self.ygrid = np.repeat(ys[:, None], W, axis=1)
         # tissue canvas: bounding box of the extended frame's border over all frames
@@ -446,6 +446,11 @@ class Scene:
         self.smoke_grey = _F32(nui.uniform(0.75, 0.9))
 
     # -- geometry -----------------------------------------------------------------------
+    def _right_pad(self) -> int:
+        """Columns the image grid extends to the right so that every right-view pixel's
+        tissue is covered: the largest disparity, rounded up, plus 2."""
+        return int(math.ceil(max(self.fbz) * float(self.inv_depth.max()))) + 2
+
     def _tissue_h(self, t: int) -> np.ndarray:
         """(3, 3) homography image-with-deformation -> tissue canvas of frame t."""
         off = np.array([[1, 0, self.offset[0]], [0, 1, self.offset[1]], [0, 0, 1.0]])
