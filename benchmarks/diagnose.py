@@ -39,7 +39,7 @@ from s3tracker.data.seeds import VALIDATION
 from s3tracker.data.synthetic import render_clip
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_model
-from s3tracker.model.matching import affinity_logits, node_grid
+from s3tracker.model.matching import affinity_logits, corner_nodes, node_grid
 from s3tracker.model.network import S3Net
 from s3tracker.model.position import sine_position
 from s3tracker.train.views import apply_view, random_views, warp_labels
@@ -182,18 +182,6 @@ def readout(logits: torch.Tensor, h: int, w: int, mode: str, radius: int | None 
     return local_soft_argmax(logits, h, w, radius, scale)
 
 
-def corner_nodes(gxy: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """Points gxy (n, 2) grid coordinates -> the 4 nodes around each, (4, n) int64 indices,
-    and their bilinear weights (4, n) (points clipped to the grid, as `S3Tracker.flow_at`)."""
-    gx, gy = np.clip(gxy[:, 0], 0, w - 1), np.clip(gxy[:, 1], 0, h - 1)
-    x0 = np.minimum(np.floor(gx), w - 2).astype(np.int64)
-    y0 = np.minimum(np.floor(gy), h - 2).astype(np.int64)
-    fx, fy = gx - x0, gy - y0
-    nodes = np.stack([(y0 + dy) * w + (x0 + dx) for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1))])
-    weights = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
-    return nodes, weights
-
-
 def node_flows(logits: torch.Tensor, nodes: np.ndarray, h: int, w: int, mode: str, radius: int | None = None,
                scale: float = 1.0) -> np.ndarray:
     """Rows logits (n, h*w) of the nodes `nodes` (n,) -> their read-out flow (n, 2), grid units."""
@@ -205,7 +193,7 @@ def point_flow(g0: torch.Tensor, g1: torch.Tensor, gxy: np.ndarray, mode: str, r
                scale: float = 1.0) -> np.ndarray:
     """Displacement (n, 2) grid units of points gxy (n, 2) (grid coordinates in frame 0) from
     the pair outputs g0 -> g1 (d, h, w): the read-out flow of the 4 nodes around each point,
-    bilinearly interpolated (as `S3Tracker.flow_at` does it)."""
+    bilinearly interpolated (as `s3tracker.model.matching.flow_at` does it)."""
     _, h, w = g0.shape
     nodes, weights = corner_nodes(gxy, h, w)
     flow = node_flows(rows_logits(g0, g1, nodes.ravel()), nodes.ravel(), h, w, mode, radius, scale)

@@ -10,7 +10,7 @@ from s3tracker.errors import InputError
 from s3tracker.model import CONFIGS, S3Net
 from s3tracker.model.checkpoint import load_model, read_checkpoint, save_checkpoint
 from s3tracker.model.config import ModelConfig
-from s3tracker.model.matching import transition, windowed_soft_argmax
+from s3tracker.model.matching import affinity_logits, flow_at, transition, windowed_soft_argmax
 from s3tracker.model.position import sine_position
 from s3tracker.model.transformer import PairTransformer
 from s3tracker.train.loss import cycle_loss
@@ -97,6 +97,21 @@ def test_windowed_soft_argmax_reads_the_peak():
     logits[0, 0, 0] = 9.9                                           # far away: outside the window
     xy = windowed_soft_argmax(logits, h, w, radius=1)
     assert torch.allclose(xy[0, 0], torch.tensor([4.0, 3.0]), atol=1e-3)
+
+
+def test_sparse_flow_at_nodes_and_between_them_matches_the_dense_readout():
+    torch.manual_seed(0)
+    h, w, width, height = 5, 6, 60, 40                        # 10 px per node across, 8 down
+    g0, g1 = torch.randn(1, 8, h, w), torch.randn(1, 8, h, w)
+    target = windowed_soft_argmax(affinity_logits(g0, g1) * 0.5, h, w, radius=1)[0]      # (hw, 2) grid
+    ys, xs = np.mgrid[0:h, 0:w]
+    dense = (target.numpy() - np.stack([xs.ravel(), ys.ravel()], 1)) * [width / w, height / h]   # px
+    centres = np.stack([(xs.ravel() + 0.5) * width / w - 0.5, (ys.ravel() + 0.5) * height / h - 0.5], 1)
+    sparse = flow_at(g0, g1, centres.astype(np.float32), width, height, logit_scale=0.5, radius=1)
+    np.testing.assert_allclose(sparse, dense, atol=1e-4)       # on a node: that node's own flow
+    half = centres[[0]] + [width / w / 2, 0]                   # halfway between nodes 0 and 1
+    mid = flow_at(g0, g1, half.astype(np.float32), width, height, logit_scale=0.5, radius=1)
+    np.testing.assert_allclose(mid[0], (dense[0] + dense[1]) / 2, atol=1e-4)
 
 
 def test_label_warping_for_a_known_shift_and_zoom():

@@ -2,7 +2,7 @@
 
 Every frame is resized to the model's working size and encoded once (CNN + positions).
 Each new frame forms a pair with the previous one, and each point moves by the
-random-walk flow at its position (`S3Tracker.flow_at`): the coarse match. Then, per point:
+random-walk flow at its position (`model.matching.flow_at`): the coarse match. Then, per point:
 
 1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
    coarse match, learned local features of the full-resolution frame (2 px per sample at
@@ -55,7 +55,7 @@ import torch
 
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_model
-from s3tracker.model.matching import affinity_logits, windowed_soft_argmax
+from s3tracker.model.matching import flow_at
 from s3tracker.model.network import S3Net
 from s3tracker.tracking.base import OnlineSession, Tracker, inside
 from s3tracker.tracking.classical import LKSettings, to_gray
@@ -172,31 +172,6 @@ class S3Tracker(Tracker):
     def online(self, queries: np.ndarray) -> "S3Session":
         return S3Session(self, queries)
 
-    def flow_at(self, g0: torch.Tensor, g1: torch.Tensor, xy: np.ndarray, width: int, height: int) -> np.ndarray:
-        """Displacement (n, 2) float32 pixels of points xy (n, 2) (pixels of a width x height
-        frame) from the pair features g0 -> g1 (1, d, h, w): the random-walk flow of the four
-        nodes around each point (soft-argmax of their rows, logits times `logit_scale`, in a
-        window of `radius` nodes around the argmax), bilinearly interpolated, so only 4n rows
-        of the transition matrix are computed. The trained rows are nearly one-hot, so at
-        scale 1 the read-out keeps 9% of sub-node motion; radius 1 and scale 0.25 keep 55%
-        (the validation sweep in docs/diagnosis.md)."""
-        _, d, h, w = g0.shape
-        gx = np.clip((xy[:, 0] + 0.5) * w / width - 0.5, 0, w - 1)      # feature-grid coordinates
-        gy = np.clip((xy[:, 1] + 0.5) * h / height - 0.5, 0, h - 1)
-        x0 = np.minimum(np.floor(gx), w - 2).astype(np.int64)
-        y0 = np.minimum(np.floor(gy), h - 2).astype(np.int64)
-        fx, fy = gx - x0, gy - y0
-        corners = [(0, 0), (1, 0), (0, 1), (1, 1)]
-        nodes = np.concatenate([(y0 + dy) * w + (x0 + dx) for dx, dy in corners])          # (4n,)
-        weights = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])  # (4, n)
-        rows = g0.flatten(2)[0, :, torch.from_numpy(nodes).to(g0.device)].T                 # (4n, d)
-        target = windowed_soft_argmax(affinity_logits(rows[None], g1) * self.options.logit_scale, h, w, self.options.radius)[0]
-        node_xy = torch.from_numpy(np.stack([nodes % w, nodes // w], 1)).to(target)
-        flow = (target - node_xy).float().cpu().numpy().reshape(4, -1, 2)                   # grid units
-        disp = (flow * weights[:, :, None]).sum(0)
-        return (disp * np.array([width / w, height / h])).astype(np.float32)
-
-
 
 def build(checkpoint: str | Path | None = None, *, device: str = "cpu",
           visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
@@ -246,6 +221,10 @@ class S3Session(OnlineSession):
         working size is measured in its own pixels)."""
         return min(1.0, self.tk.model.config.image_size[1] / self.width)
 
+    def _flow(self, g0: torch.Tensor, g1: torch.Tensor, xy: np.ndarray) -> np.ndarray:
+        """Coarse displacement (n, 2) px of points xy (n, 2) px over the pair g0 -> g1."""
+        return flow_at(g0, g1, xy, self.width, self.height, self.opt.logit_scale, self.opt.radius)
+
     def _refine(self, gray0: np.ndarray, gray1: np.ndarray, xy0: np.ndarray, coarse: np.ndarray) -> np.ndarray:
         """Photometric refinement of coarse matches (n, 2) of points xy0 (n, 2) from gray0 to
         gray1 -> positions (n, 2); where the fit fails or moves more than `max_refine` nodes
@@ -288,7 +267,7 @@ class S3Session(OnlineSession):
         resolution pixels of `start`. Probability: the classifier's that the point is visible
         at its new position (1 without a classifier or with visibility off)."""
         with self.timer("matching"):
-            coarse = start + self.tk.flow_at(g0, g1, start, self.width, self.height)
+            coarse = start + self._flow(g0, g1, start)
         fb = None
         if self.tk.fine is not None and len(idx):
             coarse, fb = self._fine(idx, coarse, chained)
@@ -301,7 +280,7 @@ class S3Session(OnlineSession):
             if fb is not None:
                 ok &= fb <= self.opt.fine_threshold * self.tk.fine.step(self.width)
             else:
-                back = self._refine(gray1, gray0, new, new + self.tk.flow_at(g1, g0, new, self.width, self.height))
+                back = self._refine(gray1, gray0, new, new + self._flow(g1, g0, new))
                 ok &= np.linalg.norm(back - start, axis=1) * self._work_scale() <= self.opt.cycle_threshold
             if self.tk.classifier is not None and len(idx):
                 prob = self._classify(idx, new)
