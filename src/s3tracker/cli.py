@@ -113,8 +113,11 @@ def cmd_track(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from s3tracker.eval.evaluate import evaluate
 
+    if args.disparity and not args.three_d:
+        raise InputError("--disparity applies to --3d only")
     evaluate(args.dataset, args.tracker, args.json, tracker_options=_tracker_options(args),
-             max_clips=args.max_clips, progress=sys.stderr.isatty())
+             max_clips=args.max_clips, progress=sys.stderr.isatty(), three_d=args.three_d,
+             disparity=args.disparity or "s3")
     return 0
 
 
@@ -216,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--visibility-checkpoint")
     e.add_argument("--device", choices=["cpu", "cuda"])
     e.add_argument("--max-clips", type=_count(1), help="evaluate only the first N clips")
+    e.add_argument("--3d", dest="three_d", action="store_true",
+                   help="stereo: the STIR 3-D protocol (mm) too; needs right/ and calib.json; writes OUT_positions3d.json")
+    e.add_argument("--disparity", choices=["s3", "sgbm"], help="--3d: disparity stage (default s3, the learned one)")
     e.set_defaults(func=cmd_evaluate)
 
     m = sub.add_parser("make-data", help="generate synthetic surgical clips with exact ground truth (STIR layout)")

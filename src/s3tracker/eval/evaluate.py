@@ -12,6 +12,12 @@ the dense ground truth's queries are tracked together. Output JSON:
      "positions": "<the STIRMetrics positions file>"}
 
 NaN (a metric with nothing to average) is written as null.
+
+With `three_d` (`evaluate --3d`) each clip is tracked in stereo (`s3tracker.tracking.stereo`,
+disparity stage `disparity`) and the JSON adds the STIR 3-D protocol (`s3tracker.eval.stir3d`):
+"stir3d" and "stir3d_control" (acc at 2-32 mm, delta_avg, epe in mm), "dense3d" (depth error
+and 3-D EPE, mm, against `points_3d` where the clip has it), "stereo_ms", and "positions3d",
+STIRMetrics' 3-D positions file OUT_positions3d.json.
 """
 
 from __future__ import annotations
@@ -50,12 +56,25 @@ def positions_path(json_path: str | Path) -> Path:
     return p.with_name(p.stem + "_positions.json")
 
 
+def positions3d_path(json_path: str | Path) -> Path:
+    """The 3-D positions file written beside OUT.json by --3d: OUT_positions3d.json."""
+    p = Path(json_path)
+    return p.with_name(p.stem + "_positions3d.json")
+
+
 def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, tracker_options: dict | None = None,
-             max_clips: int | None = None, progress: bool = True) -> dict:
-    """Run one tracker over every STIR clip under `dataset`; write and return the results."""
+             max_clips: int | None = None, progress: bool = True, three_d: bool = False,
+             disparity: str = "s3") -> dict:
+    """Run one tracker over every STIR clip under `dataset`; write and return the results.
+    `three_d`: stereo tracking and the STIR 3-D protocol too (disparity stage `disparity`)."""
     clips = find_stir_clips(dataset)[:max_clips]
     tracker = make_tracker(tracker_name, **(tracker_options or {}))
-    for out in (json_path, positions_path(json_path)):
+    stereo = None
+    if three_d:
+        from s3tracker.eval.stir3d import Stereo3D
+
+        stereo = Stereo3D(tracker, disparity, (tracker_options or {}).get("device", "cpu"))
+    for out in (json_path, positions_path(json_path)) + ((positions3d_path(json_path),) if three_d else ()):
         check_writable(out)           # fail before the long work if an output cannot be written
     distances, control, tapvid, latencies, positions = [], [], [], [], {}
     for clip in tqdm(clips, desc=f"evaluate[{tracker_name}]", unit="clip", disable=not progress):
@@ -64,8 +83,13 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
         queries = [start]
         if clip.dense_gt is not None:
             queries.append(np.asarray(clip.dense_gt["queries"], dtype=np.float64))
-        result = tracker.track(video, np.concatenate(queries), progress=progress)
+        if stereo is None:
+            result = tracker.track(video, np.concatenate(queries), progress=progress)
+        else:
+            result = stereo.track(clip, video, np.concatenate(queries), progress=progress)
         n = len(start)
+        if stereo is not None:
+            stereo.score(clip, result, n)
         pred_end = result.tracks[-1, :n]
         distances.append(stir_clip_distances(pred_end, clip.end_points, width=video.width))
         control.append(stir_control_distances(clip.start_points, clip.end_points, width=video.width))
@@ -87,10 +111,19 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
         "latency_ms": latency_summary(np.concatenate(latencies), warmup=0),
         "positions": str(positions_path(json_path)),
     }
+    if stereo is not None:
+        from s3tracker.eval.stir3d import write_positions_3d
+
+        summary.update(stereo.summary(str(positions3d_path(json_path))))
+        write_positions_3d(positions3d_path(json_path), stereo.positions)
     write_positions_json(positions_path(json_path), positions)
     with atomic_output(json_path) as tmp:
         tmp.write_text(json.dumps(_clean(summary), indent=2))
     stir = summary["stir"]
     print(f"{tracker_name}: STIR delta_avg {stir['delta_avg']:.3f}, EPE {stir['epe']:.2f} px "
           f"over {stir['n_points']} points in {len(clips)} clips -> {json_path}")
+    if stereo is not None:
+        s3d = summary["stir3d"]
+        print(f"{tracker_name} + {disparity} disparity: STIR 3-D delta_avg {s3d['delta_avg']:.3f}, "
+              f"EPE {s3d['epe']:.2f} mm over {s3d['n_points']} points")
     return summary

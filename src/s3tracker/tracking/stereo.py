@@ -1,0 +1,356 @@
+"""Stereo 3-D tracking: any 2-D tracker on the left view, a disparity stage per point, and
+triangulation into the left camera frame (mm).
+
+    session = StereoTracker(tracker, rect).online(queries)
+    for left, right in frames:                          # (H, W, 3) uint8 RGB each
+        out = session.step(left, right)                 # StereoStep: xy, visible, xy_right,
+                                                        # visible_right, points_3d (N, 3) mm
+
+The 2-D tracker runs on the original left frames (its tracks are the same as without
+stereo). For the disparity each pair is rectified (`s3tracker.data.stereo.Rectification`,
+identity for STIR's and the generator's row-aligned views) and each point is looked for in
+the right view along its row, by one of two stages:
+
+* `LearnedDisparity` (`s3`, the default): the learned matcher of the s3 tracker.
+  Coarse: the pair transformer of S3Net run on (left, right), the affinity row of the point
+  read only along its epipolar row, within [0, `max_disparity`] (soft-argmax around the
+  argmax); used at a point's first frame and whenever it has no valid disparity from the
+  previous frame, which is otherwise the guess (disparity changes slowly). Fine: the fine
+  stage's features of the right view in windows around the guess (three windows a window
+  apart on the coarse frames), the point's left descriptor read along the centre row
+  (soft-argmax within a sample of the peak), re-centred and read again: sub-pixel. Left-right
+  consistency: the right match's descriptor is read back along the left row and must land
+  within `lr_threshold` samples of the point, else the disparity is invalid (NaN) and
+  `visible_right` False.
+* `SGBMDisparity` (`sgbm`, the classical peer): OpenCV's semi-global block matching over the
+  whole rectified pair (with its own left-right check), read bilinearly at each point.
+
+A point's 3-D position is NaN where its disparity is invalid or it is not visible in the
+left view. Units: pixels of the original views; mm.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Iterable
+
+import cv2
+import numpy as np
+
+from s3tracker.data.stereo import Rectification
+from s3tracker.errors import InputError
+from s3tracker.tracking.base import OnlineSession, Tracker, iter_frames
+
+DISPARITY_STAGES = ("s3", "sgbm")
+
+
+def default_max_disparity(width: int) -> float:
+    """Largest disparity searched, px: 128 at 1280 wide (STIR's matches lie in 8-105)."""
+    return 128.0 * width / 1280.0
+
+
+def min_disparity(width: int) -> float:
+    """Smallest disparity accepted, px: 4 at 1280 wide (a depth of about 1.1 m at STIR's
+    focal length and baseline; smaller ones are noise that triangulates far away)."""
+    return 4.0 * width / 1280.0
+
+
+@dataclass
+class StereoStep:
+    """One frame: xy (N, 2) float32 left px, visible (N,) bool, xy_right (N, 2) float32 right
+    px (NaN where unknown), visible_right (N,) bool, disparity (N,) float32 rectified px (NaN
+    where invalid), points_3d (N, 3) float32 mm in the left camera frame (NaN where unknown)."""
+
+    xy: np.ndarray
+    visible: np.ndarray
+    xy_right: np.ndarray
+    visible_right: np.ndarray
+    disparity: np.ndarray
+    points_3d: np.ndarray
+
+
+@dataclass
+class StereoResult:
+    """tracks (T, N, 2), visible (T, N), tracks_right (T, N, 2), visible_right (T, N),
+    disparity (T, N) px, points_3d (T, N, 3) float32 mm; latency_ms (T,) the whole step and
+    stereo_ms (T,) its disparity stage and triangulation."""
+
+    tracks: np.ndarray
+    visible: np.ndarray
+    tracks_right: np.ndarray
+    visible_right: np.ndarray
+    disparity: np.ndarray
+    points_3d: np.ndarray
+    latency_ms: np.ndarray
+    stereo_ms: np.ndarray
+
+
+class DisparityStage:
+    """Finds rectified points of the left view in the right view along their rows."""
+
+    def reset(self, n: int) -> None:
+        """Forget the state of a previous stream; n points follow."""
+
+    def __call__(self, left: np.ndarray, right: np.ndarray, xy: np.ndarray, active: np.ndarray
+                 ) -> np.ndarray:
+        """Rectified frames (H, W, 3) uint8, rectified left points (N, 2), active (N,) bool ->
+        column offsets x_left - x_right (N,) float32 px (NaN where invalid or inactive)."""
+        raise NotImplementedError
+
+
+class SGBMDisparity(DisparityStage):
+    """OpenCV StereoSGBM over the whole pair (block 5, P1 = 8 * 3 * 25, P2 = 32 * 3 * 25,
+    uniqueness 10, speckle filter 100 px / 2, left-right check 1 px), read bilinearly at the
+    points (at the rounded pixel where a neighbour is invalid)."""
+
+    def __init__(self, max_disparity: float | None = None, block: int = 5):
+        self.max_disparity, self.block = max_disparity, block
+        self._sgbm, self._width = None, None
+
+    def _matcher(self, width: int):
+        if self._sgbm is None or self._width != width:
+            nd = int(math.ceil((self.max_disparity or default_max_disparity(width)) / 16.0)) * 16
+            b = self.block
+            self._sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=max(16, nd), blockSize=b,
+                                               P1=8 * 3 * b * b, P2=32 * 3 * b * b, disp12MaxDiff=1,
+                                               uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                               mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+            self._width = width
+        return self._sgbm
+
+    def disparity_map(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """Rectified frames -> (H, W) float32 column offsets px, NaN where SGBM has none."""
+        gl, gr = (cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in (left, right))
+        d = self._matcher(left.shape[1]).compute(gl, gr).astype(np.float32) / 16.0
+        d[d < min_disparity(left.shape[1])] = np.nan
+        return d
+
+    def __call__(self, left, right, xy, active):
+        d = self.disparity_map(left, right)
+        return read_map(d, xy, active)
+
+
+def read_map(d: np.ndarray, xy: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Bilinear read of a map (H, W) with NaN holes at points (N, 2) -> (N,) float32; the
+    rounded pixel's value where a neighbour is NaN; NaN outside the map or where inactive."""
+    h, w = d.shape
+    out = np.full(len(xy), np.nan, np.float32)
+    for i in np.flatnonzero(active & np.isfinite(xy).all(1)):
+        x, y = float(xy[i, 0]), float(xy[i, 1])
+        if not (0 <= x <= w - 1 and 0 <= y <= h - 1):
+            continue
+        x0, y0 = min(int(x), w - 2), min(int(y), h - 2)
+        fx, fy = x - x0, y - y0
+        q = d[y0:y0 + 2, x0:x0 + 2]
+        if np.isfinite(q).all():
+            out[i] = (q[0, 0] * (1 - fx) * (1 - fy) + q[0, 1] * fx * (1 - fy) + q[1, 0] * (1 - fx) * fy
+                      + q[1, 1] * fx * fy)
+        else:
+            out[i] = d[int(round(y)), int(round(x))]
+    return out
+
+
+def _row_readout(desc, rows, scale, around: int = 1):
+    """desc (n, C); rows (n, C, S) features along a row -> (offset (n,) samples from the
+    centre: soft-argmax within `around` samples of the peak, the peak's logit (n,), which is
+    comparable across windows)."""
+    import torch
+
+    logits = torch.einsum("nc,ncs->ns", desc, rows) * scale
+    s = rows.shape[-1]
+    grid = torch.arange(s, dtype=logits.dtype, device=logits.device) - s // 2
+    peak = logits.max(-1).values
+    best = grid[logits.argmax(-1)]
+    logits = logits.masked_fill((grid[None] - best[:, None]).abs() > around, float("-inf"))
+    return logits.softmax(-1) @ grid, peak
+
+
+class LearnedDisparity(DisparityStage):
+    """The learned disparity: the fine stage's features scanned along the epipolar row
+    (coarse), then read to sub-pixel around the best match, with a left-right check (see the
+    module's notes). `tracker`: an `S3Tracker` whose fine network is used (the packaged one
+    when None). `sample_step`: video px between feature samples (default the fine stage's
+    own, 2 px at 1280 wide)."""
+
+    def __init__(self, tracker=None, device: str = "cpu", max_disparity: float | None = None,
+                 lr_threshold: float = 1.0, sample_step: float | None = None):
+        import torch
+
+        from s3tracker.tracking.s3 import S3Tracker
+
+        if tracker is None or getattr(tracker, "fine", None) is None:
+            tracker = S3Tracker.load(device=device)
+        if tracker.fine is None:
+            raise InputError("the learned disparity needs the fine stage (weights/fine.safetensors)")
+        self.fine, self.device = tracker.fine, tracker.device
+        self.max_disparity, self.lr_threshold, self.sample_step = max_disparity, lr_threshold, sample_step
+        self.prev: np.ndarray | None = None            # (N,) last valid column offsets, NaN = none
+        self.scans = 0                                 # frames on which some point needed the full scan
+        self._torch = torch
+
+    def reset(self, n: int) -> None:
+        self.prev = np.full(n, np.nan, np.float32)
+        self.scans = 0
+
+    def _tensor(self, frame: np.ndarray):
+        t = self._torch
+        return t.from_numpy(np.ascontiguousarray(frame)).to(self.device).permute(2, 0, 1)[None].float() / 255.0
+
+    def _features(self, frame, centres: np.ndarray, radius: int, step: float):
+        """Fine features (n, C, 2 radius + 1, 2 radius + 1) of windows centred on centres (n, 2) px."""
+        from s3tracker.model.fine import MARGIN
+        from s3tracker.model.visibility import extract_patches
+
+        torch = self._torch
+        s = 2 * radius + 1
+        c = torch.from_numpy(np.ascontiguousarray(centres, np.float32)).to(self.device)
+        patches = extract_patches(frame, c, s + 2 * MARGIN, step)
+        feats = self.fine.net(patches.contiguous(memory_format=torch.channels_last))
+        return feats[..., MARGIN:MARGIN + s, MARGIN:MARGIN + s]
+
+    def __call__(self, left, right, xy, active):
+        torch = self._torch
+        n = len(xy)
+        if self.prev is None or len(self.prev) != n:
+            self.reset(n)
+        out = np.full(n, np.nan, np.float32)
+        idx = np.flatnonzero(active & np.isfinite(xy).all(1))
+        if not len(idx):
+            return out
+        W = left.shape[1]
+        step = self.sample_step or self.fine.step(W)
+        r, b = self.fine.radius, self.fine.back_radius
+        dmax = self.max_disparity or default_max_disparity(W)
+        with torch.inference_mode():
+            lt, rt = self._tensor(left), self._tensor(right)
+            pts = xy[idx].astype(np.float32)
+            lf = self._features(lt, pts, b, step)                        # (n, C, 2b+1, 2b+1) left windows
+            desc = lf[:, :, b, b].contiguous()
+            guess = self.prev[idx]
+            need = ~np.isfinite(guess)
+            # coarse: windows along the row covering [0, dmax] where there is no guess
+            span = 2 * r * step
+            scan = (np.arange(int(math.ceil((dmax + step) / span))) + 0.5) * span
+            offs = np.full((len(idx), len(scan) if need.any() else 1), np.nan, np.float32)
+            offs[need] = scan
+            offs[~need, 0] = guess[~need]                                # one window around the guess
+            self.scans += int(need.any())
+            keep = np.isfinite(offs)
+            rows, cols = np.nonzero(keep)
+            centres = np.stack([pts[rows, 0] - offs[rows, cols], pts[rows, 1]], 1)
+            fmap = self._features(rt, centres, r, step)
+            off, score = _row_readout(desc[torch.from_numpy(rows).to(self.device)], fmap[:, :, r, :],
+                                      self.fine.net.scale)
+            best = np.full(offs.shape, -np.inf, np.float32)
+            best[rows, cols] = score.cpu().numpy()
+            xr_all = np.full(offs.shape, np.nan, np.float32)
+            xr_all[rows, cols] = centres[:, 0] + off.cpu().numpy() * step
+            pick = best.argmax(1)
+            xr = xr_all[np.arange(len(idx)), pick]
+            # re-centre on the match and read again
+            fmap2 = self._features(rt, np.stack([xr, pts[:, 1]], 1), b, step)
+            off2, _ = _row_readout(desc, fmap2[:, :, b, :], self.fine.net.scale)
+            xr = xr + off2.cpu().numpy() * step
+            # left-right check: the right match's descriptor read back along the left row
+            from s3tracker.model.fine import sample_descriptors
+
+            rdesc = sample_descriptors(fmap2, torch.stack([off2, torch.zeros_like(off2)], 1))
+            back, _ = _row_readout(rdesc, lf[:, :, b, :], self.fine.net.scale)
+            ok = (back.abs() <= self.lr_threshold).cpu().numpy()
+        found = (pts[:, 0] - xr).astype(np.float32)
+        ok &= np.isfinite(found) & (found >= min_disparity(W)) & (found <= dmax + step)
+        out[idx[ok]] = found[ok]
+        self.prev[idx] = np.where(ok, found, np.nan)
+        return out
+
+
+def make_disparity(name: str, tracker: Tracker | None = None, device: str = "cpu") -> DisparityStage:
+    """A disparity stage by name: "s3" (learned; reuses `tracker`'s networks when it is an
+    s3 tracker) or "sgbm"."""
+    if name == "sgbm":
+        return SGBMDisparity()
+    if name == "s3":
+        return LearnedDisparity(tracker if getattr(tracker, "fine", None) is not None else None, device=device)
+    raise InputError(f"unknown disparity stage '{name}' (choose from: {', '.join(DISPARITY_STAGES)})")
+
+
+class StereoSession:
+    """Streaming 3-D tracking of queries (N, 3) (t, x, y) in original left pixels."""
+
+    def __init__(self, session: OnlineSession, rect: Rectification, stage: DisparityStage):
+        self.session, self.rect, self.stage = session, rect, stage
+        stage.reset(len(session.queries))
+
+    def step(self, left: np.ndarray, right: np.ndarray) -> StereoStep:
+        """One stereo pair (H, W, 3) uint8 RGB each, original views -> `StereoStep`."""
+        if left.shape != right.shape:
+            raise InputError(f"left and right frames differ in size: {left.shape[1]}x{left.shape[0]} vs "
+                             f"{right.shape[1]}x{right.shape[0]}")
+        xy, vis = self.session.step(left)
+        t0 = time.perf_counter()
+        lr, rr = self.rect.rectify(left, right)
+        xy_rect = self.rect.left_to_rectified(xy)
+        offset = self.stage(lr, rr, xy_rect.astype(np.float32), vis)
+        ok = np.isfinite(offset) & vis
+        disparity = np.where(ok, self.rect.disparity(xy_rect[:, 0], xy_rect[:, 0] - offset), np.nan)
+        ok &= disparity > 0
+        disparity = np.where(ok, disparity, np.nan)
+        right_rect = np.stack([xy_rect[:, 0] - offset, xy_rect[:, 1]], 1)
+        xy_right = np.where(ok[:, None], self.rect.rectified_to_right(np.where(ok[:, None], right_rect, np.nan)),
+                            np.nan)
+        h, w = right.shape[:2]
+        vis_right = ok & (xy_right[:, 0] >= 0) & (xy_right[:, 0] <= w - 1) & (xy_right[:, 1] >= 0) & \
+            (xy_right[:, 1] <= h - 1)
+        pts = self.rect.triangulate(xy_rect, disparity)
+        self.stereo_ms = (time.perf_counter() - t0) * 1000.0
+        return StereoStep(xy, vis, xy_right.astype(np.float32), vis_right, disparity.astype(np.float32),
+                          pts.astype(np.float32))
+
+
+class StereoTracker:
+    """A 2-D `Tracker` plus a disparity stage and a rectification: 3-D tracks in mm."""
+
+    def __init__(self, tracker: Tracker, rect: Rectification, disparity: str | DisparityStage = "s3",
+                 device: str = "cpu"):
+        self.tracker, self.rect = tracker, rect
+        self.stage = make_disparity(disparity, tracker, device) if isinstance(disparity, str) else disparity
+
+    def online(self, queries: np.ndarray) -> StereoSession:
+        return StereoSession(self.tracker.online(queries), self.rect, self.stage)
+
+    def track(self, pairs: Iterable[tuple[np.ndarray, np.ndarray]], queries: np.ndarray,
+              total: int | None = None, progress: bool = False) -> StereoResult:
+        """Track queries (N, 3) through stereo pairs (left, right) -> `StereoResult`."""
+        from tqdm import tqdm
+
+        session = self.online(queries)
+        steps, latency, stereo = [], [], []
+        for left, right in tqdm(pairs, total=total, disable=not progress, desc="track[stereo]", unit="frame",
+                                leave=False):
+            t0 = time.perf_counter()
+            steps.append(session.step(left, right))
+            latency.append((time.perf_counter() - t0) * 1000.0)
+            stereo.append(session.stereo_ms)
+        if not steps:
+            raise InputError("the stereo video has no frames")
+        stack = lambda k: np.stack([getattr(s, k) for s in steps])
+        return StereoResult(stack("xy").astype(np.float32), stack("visible"), stack("xy_right"),
+                            stack("visible_right"), stack("disparity"), stack("points_3d"),
+                            np.asarray(latency), np.asarray(stereo))
+
+
+def stereo_pairs(left_video, right_video) -> tuple[Iterable[tuple[np.ndarray, np.ndarray]], int | None]:
+    """Two videos (anything `iter_frames` takes) -> (pairs, length or None); `InputError`
+    if their lengths or sizes differ."""
+    lf, ln = iter_frames(left_video)
+    rf, rn = iter_frames(right_video)
+    if ln is not None and rn is not None and ln != rn:
+        raise InputError(f"the left and right videos differ in length ({ln} and {rn} frames)")
+
+    def pairs():
+        for a, b in zip(lf, rf):
+            yield a, b
+
+    return pairs(), ln
