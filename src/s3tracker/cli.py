@@ -77,6 +77,17 @@ def cmd_track(args: argparse.Namespace) -> int:
     from s3tracker.tracking.live import prepare_queries, run_track, uses_stream_loop
     from s3tracker.tracking.overlay import write_overlay
 
+    if args.disparity and not args.stereo:
+        raise InputError("--disparity applies to --stereo only")
+    if args.stereo:
+        if uses_stream_loop(args):
+            raise InputError("--stereo takes a recorded STIR sequence or SurgT case, not a live source or "
+                             "--jsonl/--frames/--pace/--realtime/--duration")
+        if not args.output:
+            raise InputError("the following arguments are required: --output")
+        from s3tracker.tracking.stereo import run_stereo_track
+
+        return run_stereo_track(args, _tracker_options(args))
     if uses_stream_loop(args):      # camera, stream URL, '-', or frame by frame (--jsonl, --frames, --pace, ...)
         return run_track(args, _tracker_options(args))
     for flag in ("timeout", "source_option"):
@@ -190,6 +201,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--fine-checkpoint", help="fine-stage checkpoint (train --stage fine) for --tracker s3")
     t.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for --tracker s3")
     t.add_argument("--device", choices=["cpu", "cuda"], help="device for --tracker s3 (default cpu)")
+    t.add_argument("--stereo", action="store_true",
+                   help="3-D tracking of a STIR sequence (with right/ and calib.json) or a SurgT case: the npz adds "
+                        "points_3d (T,N,3) mm in the left camera frame (NaN: no valid disparity), tracks_right, "
+                        "visible_right; --overlay shows both views")
+    t.add_argument("--disparity", choices=["s3", "sgbm"],
+                   help="--stereo: disparity stage, s3 (learned, default) or sgbm (OpenCV)")
     f = t.add_mutually_exclusive_group()
     f.add_argument("--mask", metavar="PNG", help="field-of-view mask (nonzero = tissue): --grid points start "
                                                  "inside it, points outside it count as hidden")

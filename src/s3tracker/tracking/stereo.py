@@ -11,17 +11,18 @@ stereo). For the disparity each pair is rectified (`s3tracker.data.stereo.Rectif
 identity for STIR's and the generator's row-aligned views) and each point is looked for in
 the right view along its row, by one of two stages:
 
-* `LearnedDisparity` (`s3`, the default): the learned matcher of the s3 tracker.
-  Coarse: the pair transformer of S3Net run on (left, right), the affinity row of the point
-  read only along its epipolar row, within [0, `max_disparity`] (soft-argmax around the
-  argmax); used at a point's first frame and whenever it has no valid disparity from the
-  previous frame, which is otherwise the guess (disparity changes slowly). Fine: the fine
-  stage's features of the right view in windows around the guess (three windows a window
-  apart on the coarse frames), the point's left descriptor read along the centre row
-  (soft-argmax within a sample of the peak), re-centred and read again: sub-pixel. Left-right
+* `LearnedDisparity` (`s3`, the default): the learned matcher's fine stage (its features of
+  the full-resolution views, 2 px per sample at 1280 wide), constrained to the epipolar row.
+  Coarse: at a point's first frame, and whenever it has no valid disparity from the previous
+  frame, the point's left descriptor is correlated with windows of right features laid
+  along its row over [0, `max_disparity`] and the best window wins; otherwise the previous
+  frame's disparity is the guess (one window; disparity changes slowly). Fine: the soft-
+  argmax along the window's centre row within a sample of its peak: sub-pixel. Left-right
   consistency: the right match's descriptor is read back along the left row and must land
   within `lr_threshold` samples of the point, else the disparity is invalid (NaN) and
-  `visible_right` False.
+  `visible_right` False. (S3Net's own affinity, read along the row, was tried as the coarse
+  stage: its nodes are 32 px apart at 1280 wide and its median error was 22 px on the
+  stereo set, worse than the scan.)
 * `SGBMDisparity` (`sgbm`, the classical peer): OpenCV's semi-global block matching over the
   whole rectified pair (with its own left-right check), read bilinearly at each point.
 
@@ -169,7 +170,7 @@ def _row_readout(desc, rows, scale, around: int = 1):
 
 class LearnedDisparity(DisparityStage):
     """The learned disparity: the fine stage's features scanned along the epipolar row
-    (coarse), then read to sub-pixel around the best match, with a left-right check (see the
+    (coarse), read to sub-pixel in the best window, with a left-right check (see the
     module's notes). `tracker`: an `S3Tracker` whose fine network is used (the packaged one
     when None). `sample_step`: video px between feature samples (default the fine stage's
     own, 2 px at 1280 wide)."""
@@ -234,7 +235,8 @@ class LearnedDisparity(DisparityStage):
             span = 2 * r * step
             scan = (np.arange(int(math.ceil((dmax + step) / span))) + 0.5) * span
             offs = np.full((len(idx), len(scan) if need.any() else 1), np.nan, np.float32)
-            offs[need] = scan
+            if need.any():
+                offs[need] = scan
             offs[~need, 0] = guess[~need]                                # one window around the guess
             self.scans += int(need.any())
             keep = np.isfinite(offs)
@@ -248,15 +250,14 @@ class LearnedDisparity(DisparityStage):
             xr_all = np.full(offs.shape, np.nan, np.float32)
             xr_all[rows, cols] = centres[:, 0] + off.cpu().numpy() * step
             pick = best.argmax(1)
+            sel = torch.from_numpy(np.flatnonzero(keep.ravel()).searchsorted(
+                np.arange(len(idx)) * offs.shape[1] + pick)).to(self.device)   # the chosen window per point
             xr = xr_all[np.arange(len(idx)), pick]
-            # re-centre on the match and read again
-            fmap2 = self._features(rt, np.stack([xr, pts[:, 1]], 1), b, step)
-            off2, _ = _row_readout(desc, fmap2[:, :, b, :], self.fine.net.scale)
-            xr = xr + off2.cpu().numpy() * step
             # left-right check: the right match's descriptor read back along the left row
             from s3tracker.model.fine import sample_descriptors
 
-            rdesc = sample_descriptors(fmap2, torch.stack([off2, torch.zeros_like(off2)], 1))
+            o = off[sel]
+            rdesc = sample_descriptors(fmap[sel], torch.stack([o, torch.zeros_like(o)], 1))
             back, _ = _row_readout(rdesc, lf[:, :, b, :], self.fine.net.scale)
             ok = (back.abs() <= self.lr_threshold).cpu().numpy()
         found = (pts[:, 0] - xr).astype(np.float32)
@@ -354,3 +355,99 @@ def stereo_pairs(left_video, right_video) -> tuple[Iterable[tuple[np.ndarray, np
             yield a, b
 
     return pairs(), ln
+
+
+@dataclass
+class StereoSource:
+    """A stereo recording: each `pairs()` call streams (left, right) original frames (H, W, 3) uint8 from the start;
+    width, height of one view; length (frames, or None); fps; rect its rectification."""
+
+    path: str
+    width: int
+    height: int
+    length: int | None
+    fps: float
+    rect: Rectification
+    _pairs: object
+
+    def pairs(self) -> Iterable[tuple[np.ndarray, np.ndarray]]:
+        return self._pairs()
+
+
+def open_stereo(path) -> StereoSource:
+    """A STIR sequence folder (left/seqNN beside right/seqNN and calib.json) or a SurgT case
+    folder (video.mp4 with both views, calibration.yaml) -> `StereoSource`; `InputError`
+    in one line for anything else, e.g. a sequence without a right view."""
+    from pathlib import Path
+
+    from s3tracker.data.video import open_video
+
+    p = Path(path)
+    if p.is_dir() and (p / "calibration.yaml").is_file():
+        from s3tracker.data.stereo import surgt_calibration
+        from s3tracker.data.surgt import read_surgt
+
+        case = read_surgt(p)
+        cal = surgt_calibration(case.calibration, str(p / "calibration.yaml"))
+        w, h = case.view_width, case.view_height
+        return StereoSource(str(p), w, h, case.num_frames, float(case.fps),
+                            cal.rectification(w, h), lambda: case.stereo_frames(rectify=False))
+    if p.is_dir() and (p / "frames").is_dir():
+        from s3tracker.data.stereo import stir_calibration
+        from s3tracker.data.stir import read_stir_clip
+
+        clip = read_stir_clip(p)
+        if clip.right_video is None:
+            raise InputError(f"--stereo: {p} has no right view (expected {clip.right_seq_dir or 'right/' + p.name}"
+                             "/frames/*.mp4 beside the left sequence)")
+        if clip.calib is None:
+            raise InputError(f"--stereo: no calib.json for {p} (expected {p.parent.parent / 'calib.json'})")
+        left, right = open_video(clip.video), open_video(clip.right_video)
+        if (left.width, left.height) != (right.width, right.height):
+            raise InputError(f"--stereo: the right view is {right.width}x{right.height}, the left "
+                             f"{left.width}x{left.height}")
+        rect = stir_calibration(clip.calib, str(p.parent.parent / "calib.json")).rectification(left.width, left.height)
+        n = stereo_pairs(left, right)[1]
+        return StereoSource(str(p), left.width, left.height, n, left.fps, rect,
+                            lambda: stereo_pairs(open_video(clip.video), open_video(clip.right_video))[0])
+    raise InputError(f"--stereo needs a STIR sequence folder (left/seqNN with right/seqNN and calib.json) or a "
+                     f"SurgT case folder (video.mp4 and calibration.yaml): {p}")
+
+
+def run_stereo_track(args, tracker_options: dict) -> int:
+    """`s3tracker track SOURCE --stereo`: 3-D tracks into the npz (see the CLI's help)."""
+    import sys
+
+    from s3tracker.errors import atomic_output, check_writable
+    from s3tracker.tracking import make_tracker
+    from s3tracker.tracking.live import prepare_queries
+
+    src = open_stereo(args.video)
+    first = lambda: next(iter(src.pairs()))[0]
+    queries, fov = prepare_queries(args, src.width, src.height, src.length, first)
+    tracker = make_tracker(args.tracker, **tracker_options)
+    stereo = StereoTracker(tracker, src.rect, args.disparity or "s3", tracker_options.get("device", "cpu"))
+    for out in filter(None, (args.output, args.overlay)):
+        check_writable(out)
+    res = stereo.track(src.pairs(), queries, total=src.length, progress=sys.stderr.isatty())
+    if fov is not None:
+        res.visible &= fov.contains(res.tracks)
+    with atomic_output(args.output) as tmp, open(tmp, "wb") as f:
+        np.savez(f, tracks=res.tracks, visible=res.visible, queries=queries.astype(np.float32),
+                 latency_ms=res.latency_ms, t=np.arange(len(res.tracks), dtype=np.int64),
+                 points_3d=res.points_3d, tracks_right=res.tracks_right, visible_right=res.visible_right,
+                 disparity=res.disparity, stereo_ms=res.stereo_ms)
+    valid = np.isfinite(res.points_3d).all(-1) & res.visible
+    print(f"tracks: {args.output}  ({len(queries)} points, {len(res.tracks)} frames, median "
+          f"{np.median(res.latency_ms):.1f} ms/frame of which stereo {np.median(res.stereo_ms):.1f}; "
+          f"3-D for {valid.sum() / max(res.visible.sum(), 1):.0%} of visible points)")
+    if args.overlay:
+        from s3tracker.tracking.overlay import write_overlay
+
+        w = src.width
+        both = (np.hstack([a, b]) for a, b in src.pairs())
+        right = np.where(np.isfinite(res.tracks_right), res.tracks_right + [w, 0], -1e6)
+        write_overlay(both, np.concatenate([res.tracks, right], 1), np.concatenate([res.visible, res.visible_right], 1),
+                      args.overlay, fps=src.fps, query_t=np.concatenate([queries[:, 0], queries[:, 0]]))
+        print(f"overlay: {args.overlay} (left | right)")
+    return 0

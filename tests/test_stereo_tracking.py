@@ -1,0 +1,69 @@
+"""Stereo 3-D tracking (s3tracker.tracking.stereo) and `track --stereo`."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from s3tracker.cli import main
+from s3tracker.data.stereo import read_stir_calibration
+from s3tracker.data.synthetic import make_dataset
+from s3tracker.data.video import read_frames
+from s3tracker.errors import InputError
+from s3tracker.tracking import make_tracker
+from s3tracker.tracking.stereo import SGBMDisparity, StereoTracker, open_stereo
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stereo")
+    seq, = make_dataset(root, clips=1, frames=3, width=320, height=256, seed=1004, points=6, progress=False,
+                        stereo=True)
+    return seq
+
+
+def test_session_step_left_right_sgbm(clip):
+    rect = read_stir_calibration(clip.parent.parent / "calib.json").rectification(320, 256)
+    gt = np.load(clip / "groundtruth.npz")
+    L = read_frames(next((clip / "frames").glob("*.mp4")))
+    R = read_frames(next((clip.parent.parent / "right" / "seq00" / "frames").glob("*.mp4")))
+    session = StereoTracker(make_tracker("zero"), rect, SGBMDisparity()).online(gt["queries"])
+    out = session.step(L[0], R[0])
+    assert out.points_3d.shape == (6, 3) and out.points_3d.dtype == np.float32
+    assert out.xy_right.shape == (6, 2) and out.visible_right.shape == (6,)
+    ok = np.isfinite(out.points_3d).all(1)
+    assert (ok == out.visible_right).all() and ok.sum() >= 3
+    err = np.abs(out.points_3d[ok, 2] - gt["points_3d"][0, ok, 2])
+    assert np.median(err) < 3.0                                   # mm at about 80 mm
+    with pytest.raises(InputError, match="differ in size"):
+        session.step(L[1], R[1][:, :100])
+
+
+def test_track_stereo_cli_writes_3d(clip, tmp_path, capsys):
+    q = tmp_path / "q.csv"
+    q.write_text("t,x,y\n0,160,128\n0,100,90\n")
+    out = tmp_path / "o.npz"
+    assert main(["track", str(clip), "--queries", str(q), "--output", str(out), "--stereo", "--tracker", "lk",
+                 "--disparity", "sgbm"]) == 0
+    z = np.load(out)
+    assert z["points_3d"].shape == (3, 2, 3) and z["points_3d"].dtype == np.float32
+    assert z["tracks_right"].shape == (3, 2, 2) and z["visible_right"].shape == (3, 2)
+    assert np.isnan(z["points_3d"][~z["visible_right"]]).all()
+
+
+def test_stereo_refused_without_right_view(clip, tmp_path, capsys):
+    root = tmp_path / "case"
+    shutil.copytree(clip.parent.parent, root)
+    shutil.rmtree(root / "right")
+    q = tmp_path / "q.csv"
+    q.write_text("t,x,y\n0,160,128\n")
+    out = tmp_path / "o.npz"
+    assert main(["track", str(root / "left" / "seq00"), "--queries", str(q), "--output", str(out),
+                 "--stereo", "--tracker", "lk"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no right view" in err and "Traceback" not in err
+    assert not out.exists()
+    with pytest.raises(InputError, match="--stereo needs"):
+        open_stereo(tmp_path)
+    assert main(["evaluate", str(root), "--tracker", "zero", "--3d", "--json", str(tmp_path / "e.json")]) == 2
+    assert "--3d needs the right view" in capsys.readouterr().err
