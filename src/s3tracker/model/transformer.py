@@ -15,17 +15,20 @@ from torch import nn
 
 
 def _partition(x: torch.Tensor, windows: int) -> torch.Tensor:
-    """(B, H, W, C) -> (B * windows^2, H/windows * W/windows, C)."""
+    """(B, H, W, C) -> (B * windows^2, H/windows * W/windows, C): window-major, each window's
+    tokens row-major. In the shape comments n = windows, h' = H/n, w' = W/n."""
     b, h, w, c = x.shape
-    x = x.view(b, windows, h // windows, windows, w // windows, c)
-    return x.permute(0, 1, 3, 2, 4, 5).reshape(b * windows * windows, -1, c)
+    x = x.view(b, windows, h // windows, windows, w // windows, c)       # (B, n, h', n, w', C)
+    x = x.permute(0, 1, 3, 2, 4, 5)                                      # (B, n, n, h', w', C)
+    return x.reshape(b * windows * windows, -1, c)                       # (B*n*n, h'*w', C)
 
 
 def _merge(x: torch.Tensor, windows: int, b: int, h: int, w: int) -> torch.Tensor:
     """Inverse of `_partition`: -> (B, H, W, C)."""
     c = x.shape[-1]
-    x = x.view(b, windows, windows, h // windows, w // windows, c)
-    return x.permute(0, 1, 3, 2, 4, 5).reshape(b, h, w, c)
+    x = x.view(b, windows, windows, h // windows, w // windows, c)       # (B, n, n, h', w', C)
+    x = x.permute(0, 1, 3, 2, 4, 5)                                      # (B, n, h', n, w', C)
+    return x.reshape(b, h, w, c)                                         # (B, H, W, C)
 
 
 @functools.lru_cache(maxsize=16)
@@ -47,7 +50,7 @@ def _region_mask(h: int, w: int, windows: int, device: torch.device) -> torch.Te
         for ws in (slice(0, w - ww), slice(w - ww, w - sw), slice(w - sw, w)):
             region[:, hs, ws, :] = label
             label += 1
-    ids = _partition(region, windows).squeeze(-1)            # (windows^2, L)
+    ids = _partition(region, windows).squeeze(-1)            # (windows^2, L), L = (H/windows) (W/windows)
     return ids[:, :, None] == ids[:, None, :]
 
 
@@ -78,21 +81,21 @@ class AttentionLayer(nn.Module):
             sh, sw = (h // windows // 2, w // windows // 2) if shift else (0, 0)
 
             def split(t: torch.Tensor) -> torch.Tensor:
-                t = t.view(b, h, w, c)
+                t = t.view(b, h, w, c)                                   # (B, H, W, C)
                 if shift:
                     t = torch.roll(t, shifts=(-sh, -sw), dims=(1, 2))
-                return _partition(t, windows)
+                return _partition(t, windows)                            # (B*n*n, h'*w', C)
 
             q, k, v = split(q), split(k), split(v)
             if shift:
                 mask = _shift_mask(h, w, windows, x.device, b)
         msg = F.scaled_dot_product_attention(q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1), attn_mask=mask)
-        msg = msg.squeeze(1)
+        msg = msg.squeeze(1)                                             # (B*n*n, h'*w', C), or (B, H*W, C)
         if windows > 1:
-            msg = _merge(msg, windows, b, h, w)
+            msg = _merge(msg, windows, b, h, w)                          # (B, H, W, C)
             if shift:
                 msg = torch.roll(msg, shifts=(sh, sw), dims=(1, 2))
-            msg = msg.reshape(b, h * w, c)
+            msg = msg.reshape(b, h * w, c)                               # (B, H*W, C)
         msg = self.norm1(self.merge(msg))
         if self.ffn is not None:
             msg = self.norm2(self.ffn(torch.cat([x, msg], dim=-1)))
@@ -125,5 +128,5 @@ class PairTransformer(nn.Module):
         for i, block in enumerate(self.blocks):
             source = torch.cat([x[b:], x[:b]], dim=0)
             x = block(x, source, (h, w), windows, shift=windows > 1 and i % 2 == 1)
-        x = x.transpose(1, 2).reshape(2 * b, c, h, w)
+        x = x.transpose(1, 2).reshape(2 * b, c, h, w)                # (2B, C, H, W)
         return x[:b], x[b:]
