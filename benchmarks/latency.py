@@ -27,6 +27,12 @@ the machine, torch version and thread counts.
 with `open_video`: ms/frame per section, plus `decode` (reading the frame from the file),
 which is timed apart and is not part of the tracker's latency.
 
+`--stereo`: what `track --stereo` adds per frame, in this process: a stereo clip
+(`render_clip(..., stereo=True)`, `--points` points) is streamed through s3 with each
+disparity stage (`StereoTracker`); printed per stage: ms/frame of the whole stereo step and
+of its disparity part (rectification, matching, triangulation), median and P95 after the
+warm-up, and the disparity part as a share of the step.
+
 `--memory`: the s3 tracker streams `--memory-frames` (1,000) frames, cycling forwards and
 backwards over the clip's frames (continuous motion, no frames stored); the current RSS
 (/proc/self/statm) and the peak (VmHWM) are sampled every `--memory-sample` (100)
@@ -404,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--memory-frames", type=int, default=1000, help="frames of the --memory stream (1000)")
     p.add_argument("--memory-sample", type=int, default=100, help="RSS sampled every N frames (100)")
     p.add_argument("--cache-dir", help="keep the rendered clip here and reuse it on the next run")
+    p.add_argument("--stereo", action="store_true", help="what --stereo adds per frame (s3 + each disparity stage)")
     p.add_argument("--one", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.one:
@@ -413,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("need --frames >= 2, --warmup >= 0, --points >= 1, --grid >= 0, --memory-* >= 1")
     if args.profile and (args.size[0] % 2 or args.size[1] % 2):
         p.error("--profile writes H.264, which needs an even --size")
+    if args.stereo:
+        return stereo_report(args)
     if args.memory:
         args.trackers = [next((t for t in args.trackers if t in S3_FAMILY), "s3")]
     need_torch = any(t in S3_FAMILY for t in args.trackers)
@@ -497,6 +506,32 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(report, indent=2, default=float) + "\n")
     return 1 if failed else 0
+
+
+def stereo_report(args) -> int:
+    """`--stereo`: per-frame cost of the disparity stages on top of s3's 2-D step."""
+    from s3tracker.data.stereo import stir_calibration
+    from s3tracker.data.synthetic import render_clip
+    from s3tracker.tracking import make_tracker
+    from s3tracker.tracking.stereo import StereoTracker
+
+    w, h = args.size
+    clip = render_clip(args.seed, args.frames, w, h, points=args.points, stereo=True, crf=23 if w % 2 == 0 else None)
+    rect = stir_calibration(clip.calib).rectification(w, h)
+    tracker = make_tracker("s3", device=args.device)
+    info = dict(machine_info(args, True), precision="fp32")
+    print(header(info, args), flush=True)
+    print(f"clip: seed {args.seed}, {w}x{h}, {args.frames} frames, {args.points} query points, stereo; statistics "
+          f"after {args.warmup} warm-up frames\n")
+    print("| 2-D tracker + disparity | stereo step ms median | P95 | of which disparity ms median | P95 | share |")
+    print("|---|---|---|---|---|---|")
+    for stage in ("s3", "sgbm"):
+        res = StereoTracker(tracker, rect, stage, args.device).track(zip(clip.frames, clip.right_frames),
+                                                                     clip.queries)
+        step, extra = res.latency_ms[args.warmup:], res.stereo_ms[args.warmup:]
+        print(f"| s3 + {stage} | {np.median(step):.1f} | {np.percentile(step, 95):.1f} | {np.median(extra):.1f} "
+              f"| {np.percentile(extra, 95):.1f} | {np.median(extra) / np.median(step):.0%} |")
+    return 0
 
 
 def make_row(name: str, kind: str, n: int, res: dict, args, precision: str, device: str, gt: dict) -> dict:
