@@ -22,13 +22,13 @@ window are samples.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from s3tracker.errors import InputError
+from s3tracker.model.config import check_parameter_count, checked_config
 from s3tracker.model.visibility import extract_patches
 
 KIND = "fine"
@@ -52,25 +52,20 @@ class FineConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FineConfig":
-        """Parse a checkpoint's config with type and range checks; `InputError` otherwise."""
-        if not isinstance(d, dict) or not isinstance(d.get("name"), str) or set(d) - {f.name for f in fields(cls)}:
-            raise InputError(f"fine checkpoint config has unknown or missing keys: {str(d)[:200]}")
-        d = dict(d)
+        """Parse a checkpoint's config with the checks of `ModelConfig.from_dict` (types,
+        ranges, parameter count: `s3tracker.model.config.checked_config`); `InputError` otherwise."""
+        what = "fine checkpoint config"
+        d = checked_config(cls, d, {"dim": (4, 512), "width": (32, 8192), "radius": (1, 64)},
+                           {"channels": (5, 1, 512)}, what)
+        cfg = cls(**d)
+        check_parameter_count(cfg.approx_parameters(), what)
+        return cfg
 
-        def integer(key: str, v, lo: int, hi: int) -> int:
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise InputError(f"fine checkpoint config: {key} must be an integer in [{lo}, {hi}], found {str(v)[:40]!r}")
-            return v
-
-        if "channels" in d:
-            if not isinstance(d["channels"], (list, tuple)) or len(d["channels"]) != 5:
-                raise InputError("fine checkpoint config: channels must be a list of 5 integers")
-            d["channels"] = tuple(integer("channels", v, 1, 512) for v in d["channels"])
-        for key, lo, hi in (("dim", 4, 512), ("width", 32, 8192), ("radius", 1, 64)):
-            if key in d:
-                integer(key, d[key], lo, hi)
-        return cls(**d)
-
+    def approx_parameters(self) -> int:
+        """The network's parameter count: the five 3x3 convolutions, the 1x1 projection, the scale."""
+        widths = (3, *self.channels)
+        convs = sum(9 * a * b + b for a, b in zip(widths, widths[1:]))
+        return convs + self.channels[-1] * self.dim + self.dim + 1
 
 _DILATIONS = (1, 1, 2, 4, 1)
 MARGIN = sum(_DILATIONS)
