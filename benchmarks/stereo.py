@@ -15,6 +15,11 @@ disparity stage and prints, per stage:
    valid disparity;
 2. the disparity stage alone, given the ground-truth left positions of points visible in
    both views: median |disparity error| px, share within 0.5 px, share over 2 px, valid share.
+
+`--figures DIR` (default docs/) draws the first clip: stereo_overlay.png (its last frame,
+left | right, each dense ground-truth point where s3 put it in both views, coloured by its
+depth, joined by its epipolar match) and stereo_depth.png (depth against time of a few
+points: truth, s3 and SGBM).
 """
 
 from __future__ import annotations
@@ -88,6 +93,58 @@ def disparity_alone(clip, stage, tracker_pairs) -> np.ndarray:
     return np.concatenate(errs)
 
 
+def figures(folder: Path, clip, results: dict, n: int) -> None:
+    """The overlay with both views and the depth-against-time plot of one clip."""
+    import cv2
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from s3tracker.data.video import read_frames
+
+    folder.mkdir(parents=True, exist_ok=True)
+    gt = clip.dense_gt
+    res = results["s3"]
+    left, right = read_frames(clip.video)[-1], read_frames(clip.right_video)[-1]
+    w = left.shape[1]
+    img = np.hstack([left, right]).copy()
+    xy, xr, z = res.tracks[-1, n:], res.tracks_right[-1, n:], res.points_3d[-1, n:, 2]
+    ok = np.isfinite(z) & res.visible[-1, n:]
+    cmap = plt.get_cmap("viridis")
+    lo, hi = (np.nanpercentile(z[ok], [2, 98]) if ok.any() else (0.0, 1.0))
+    for i in np.flatnonzero(ok):
+        c = tuple(int(255 * v) for v in cmap(float(np.clip((z[i] - lo) / max(hi - lo, 1e-6), 0, 1)))[:3])
+        a, b = (int(round(xy[i, 0])), int(round(xy[i, 1]))), (int(round(xr[i, 0])) + w, int(round(xr[i, 1])))
+        cv2.line(img, a, b, c, 1, cv2.LINE_AA)
+        for p in (a, b):
+            cv2.circle(img, p, max(3, w // 200), c, -1, cv2.LINE_AA)
+    fig, ax = plt.subplots(figsize=(12, 5.2))
+    ax.imshow(img)
+    ax.set_axis_off()
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(lo, hi))
+    fig.colorbar(sm, ax=ax, fraction=0.025, label="depth (mm), s3")
+    ax.set_title(f"{clip.name}, last frame: left | right, each point where s3 found it in both views")
+    fig.tight_layout()
+    fig.savefig(folder / "stereo_overlay.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    both = gt["visible"] & gt["visible_right"]
+    pick = np.argsort(-both.sum(0))[:4]
+    for k, i in enumerate(pick):
+        col = f"C{k}"
+        ax.plot(gt["points_3d"][:, i, 2], color=col, lw=2.5, alpha=0.35, label="truth" if k == 0 else None)
+        ax.plot(results["s3"].points_3d[:, n + i, 2], color=col, lw=1.2, label="s3" if k == 0 else None)
+        ax.plot(results["sgbm"].points_3d[:, n + i, 2], color=col, lw=1.0, ls="--", label="SGBM" if k == 0 else None)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("depth Z (mm, left camera)")
+    ax.set_title(f"{clip.name}: depth of 4 points against time (gaps: no valid disparity)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(folder / "stereo_depth.png", dpi=110)
+    plt.close(fig)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", help="stereo evaluation set (default data/stereo_eval_<W>x<H>_<clips>x<frames>)")
@@ -98,6 +155,7 @@ def main() -> int:
     p.add_argument("--points", type=int, default=48)
     p.add_argument("--tracker", default="s3", help="the 2-D tracker whose tracks both stages share")
     p.add_argument("--json", help="also write the figures here")
+    p.add_argument("--figures", default="docs", help="folder for stereo_overlay.png and stereo_depth.png ('' = none)")
     args = p.parse_args()
     if args.seed < 1000:
         p.error("evaluation seeds are >= 1000")
@@ -115,12 +173,16 @@ def main() -> int:
         queries = np.concatenate([start, clip.dense_gt["queries"].astype(np.float64)])
         res2d = tracker.track(video, queries)
         d2.append(stir_clip_distances(res2d.tracks[-1, :len(start)], clip.end_points, width=video.width))
+        first = {}
         for s in STAGES:
             ev = evals[s]
             ev.tracker = ReplayTracker(res2d.tracks, res2d.visible)
-            ev.score(clip, ev.track(clip, open_video(clip.video), queries), len(start))
+            first[s] = ev.track(clip, open_video(clip.video), queries)
+            ev.score(clip, first[s], len(start))
             errs[s].append(disparity_alone(clip, alone[s], stereo_pairs(open_video(clip.video),
                                                                          open_video(clip.right_video))[0]))
+        if i == 0 and args.figures:
+            figures(Path(args.figures), clip, first, len(start))
         print(f"clip {i + 1}/{len(clips)} done ({time.time() - t0:.0f} s)", file=sys.stderr)
     out = {"dataset": str(root), "tracker": args.tracker, "clips": len(clips),
            "stir2d_delta_avg": stir_summary(d2)["delta_avg"], "stages": {}}
