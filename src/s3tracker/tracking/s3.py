@@ -246,7 +246,7 @@ class S3Session(OnlineSession):
         backward error (n,) px). Candidates: the direct match from each point's query frame
         and (when `chained`) the match from its last visible frame; the per-point choice is
         the fine matcher's. Chained, the references of points found visible move on to this
-        frame (in `_advance`), from `self.new_ref`."""
+        frame (`_move_references`), from `self.new_ref`."""
         t = torch.from_numpy(idx).to(self.tk.device)
         refs = []
         if self.opt.references in ("both", "direct") or not chained:
@@ -331,41 +331,76 @@ class S3Session(OnlineSession):
     @torch.inference_mode()
     def _advance(self, frame: np.ndarray) -> None:
         cur, gray = self._encode(frame), to_gray(frame)
+        idx, old, was_visible, visible = self._chain(cur, gray)
+        if self.opt.visibility:
+            self._anchor_lost(idx, old, was_visible, visible)
+        for a in self._due_anchors():
+            self._refind(a, cur, gray)
+        self._prune_anchors()
+        self.prev, self.prev_gray = cur, gray
+
+    # ---- the steps of _advance -------------------------------------------------------
+    def _chain(self, cur: torch.Tensor, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Chaining: every started point from the previous frame to this one (encoding cur,
+        grey image gray); positions and visibility (by `_hysteresis`) updated in place ->
+        (idx (n,) the points, old (n, 2) their previous positions, was_visible (n,),
+        visible (n,))."""
         with self.timer("transformer"):
             g_prev, g_cur = self.tk.model.pair(self.prev, cur)
         idx = np.flatnonzero(self.started)
         old = self.xy[idx].copy()
         new, ok, prob = self._match(g_prev, g_cur, self.prev_gray, gray, old, idx)
         was_visible = self.visible[idx]
-        # hysteresis: a visible point is lost below classifier_threshold; a hidden one is
-        # visible again at refind_threshold (here on its chained track, below from its anchor)
-        visible = ok & (prob >= np.where(was_visible, self.opt.classifier_threshold, self.opt.refind_threshold))
+        visible = self._hysteresis(ok, prob, was_visible)
         self.xy[idx], self.visible[idx] = new, visible
-        if self.tk.fine is not None and len(idx):
-            keep = torch.from_numpy(np.flatnonzero(visible)).to(self.tk.device)
+        self._move_references(idx, visible)
+        return idx, old, was_visible, visible
+
+    def _hysteresis(self, ok: np.ndarray, prob: np.ndarray, was_visible: np.ndarray) -> np.ndarray:
+        """(n,) visible: consistent and a classifier probability of at least
+        `classifier_threshold` for a point that was visible, `refind_threshold` for one that
+        was hidden (so an occluder's edge does not pass for the point)."""
+        return ok & (prob >= np.where(was_visible, self.opt.classifier_threshold, self.opt.refind_threshold))
+
+    def _move_references(self, idx: np.ndarray, found: np.ndarray) -> None:
+        """The fine stage's chained references of points idx[found] move to this frame (from
+        the last `_fine` call, whose points were idx)."""
+        if self.tk.fine is not None and found.any():
+            keep = torch.from_numpy(np.flatnonzero(found)).to(self.tk.device)
             self.cref.update(torch.from_numpy(idx).to(self.tk.device)[keep], self.new_ref.select(keep))
-        if self.opt.visibility:
-            lost = was_visible & ~visible
-            if lost.any():
-                self.anchors[self.t - 1] = (self.prev, self.prev_gray)
-                self.anchor_t[idx[lost]], self.anchor_xy[idx[lost]] = self.t - 1, old[lost]
-            self.anchor_t[idx[~was_visible & visible]] = -1       # visible again on its chained track
-        due = {int(a) for a in self.anchor_t if 0 <= a < self.t - 1 and (self.t - a) % self.opt.refind_every == 0}
-        for a in sorted(due):                                     # re-find hidden points from their anchors
-            hid = np.flatnonzero(self.anchor_t == a)
-            enc, a_gray = self.anchors[a]
-            with self.timer("rollback transformer"):
-                g_a, g_c = self.tk.model.pair(enc, cur)
-            a_new, a_ok, a_prob = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
-            sure = a_ok & (a_prob >= self.opt.refind_threshold)
-            self.xy[hid[sure]], self.visible[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], True, -1
-            if self.tk.fine is not None and sure.any():
-                keep = torch.from_numpy(np.flatnonzero(sure)).to(self.tk.device)
-                self.cref.update(torch.from_numpy(hid).to(self.tk.device)[keep], self.new_ref.select(keep))
-        self._prune_anchors()
-        self.prev, self.prev_gray = cur, gray
+
+    def _anchor_lost(self, idx: np.ndarray, old: np.ndarray, was_visible: np.ndarray, visible: np.ndarray) -> None:
+        """Points idx lost on this frame get the previous frame as their anchor (kept with its
+        encoding and grey image) and their position there, old; points visible again on their
+        chained track drop theirs."""
+        lost = was_visible & ~visible
+        if lost.any():
+            self.anchors[self.t - 1] = (self.prev, self.prev_gray)
+            self.anchor_t[idx[lost]], self.anchor_xy[idx[lost]] = self.t - 1, old[lost]
+        self.anchor_t[idx[~was_visible & visible]] = -1
+
+    def _due_anchors(self) -> list[int]:
+        """Anchor frames, oldest first, whose points try re-finding on this frame: older than
+        the previous frame, every `refind_every` frames after the anchor."""
+        return sorted({int(a) for a in self.anchor_t
+                       if 0 <= a < self.t - 1 and (self.t - a) % self.opt.refind_every == 0})
+
+    def _refind(self, a: int, cur: torch.Tensor, gray: np.ndarray) -> None:
+        """Re-finding: the hidden points of anchor frame a, matched from it directly to this
+        frame, become visible there (and chain on from it) where the match passes the cycle
+        check and `refind_threshold`."""
+        hid = np.flatnonzero(self.anchor_t == a)
+        enc, a_gray = self.anchors[a]
+        with self.timer("rollback transformer"):
+            g_a, g_c = self.tk.model.pair(enc, cur)
+        a_new, a_ok, a_prob = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
+        sure = a_ok & (a_prob >= self.opt.refind_threshold)
+        self.xy[hid[sure]], self.visible[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], True, -1
+        self._move_references(hid, sure)
 
     def _prune_anchors(self) -> None:
+        """Anchors no point uses are dropped; beyond `max_anchors`, the oldest goes and its
+        points stay on their chained tracks, hidden."""
         used = set(int(v) for v in self.anchor_t[self.anchor_t >= 0])
         for a in list(self.anchors):
             if a not in used:
