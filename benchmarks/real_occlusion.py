@@ -14,8 +14,8 @@ Construction (defaults in brackets):
    and cropped as benchmarks/roundtrip.py does (EndoNeRF clips: rows 0:496, the da Vinci
    status bar off, 640x496; surgt_sample/video.mp4: its left half). The clip is meant to
    be held out from the training of the model under test (the benchmark cannot check
-   that: the README's recipe trains the packaged checkpoints on both EndoNeRF clips, so
-   for a held-out figure retrain without it, or pick another `--clip`).
+   that: the recipe in docs/training.md trains the packaged checkpoints on both EndoNeRF
+   clips, so for a held-out figure retrain without it, or pick another `--clip`).
    `--static` [on]: every sequence frame shows the clip frame k(s) = `--frame` [0], so the
    tissue's true motion is exactly the warp below. `--no-static`: k(s) = `--frame` + s
    (consecutive clip frames), and the ground truth then ignores the tissue's own motion

@@ -71,7 +71,7 @@ def _packaged(name: str) -> Path:
 
 
 def default_checkpoint() -> Path:
-    """The tracker checkpoint shipped in the package (trained by the README's recipe)."""
+    """The tracker checkpoint shipped in the package (trained by the recipe in docs/training.md)."""
     path = _packaged(DEFAULT_CHECKPOINT)
     if not path.is_file():
         raise InputError(f"the default checkpoint is missing from the installation: {path}")
