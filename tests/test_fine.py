@@ -145,18 +145,18 @@ def test_one_read_and_recentred_read_find_a_clean_shift():
         assert (again - xy).norm(dim=1).max() < 1.0
 
 
-@pytest.mark.parametrize("config, message", [
-    ({"name": "fine", "dim": 10**6}, "dim must be an integer"),
-    ({"name": "fine", "channels": [8, 8, "x", 8, 8]}, "channels must be an integer"),
-    ({"name": "fine", "channels": [8, 8]}, "list of 5 integers"),
-    ({"name": "fine", "radius": True}, "radius must be an integer"),
-    ([1], "must be a JSON object"),
-    ({"name": "fine", "depth": 3}, "unknown or missing keys")])
-def test_config_checks_are_the_shared_ones(config, message):
+def test_config_checks_are_the_shared_ones():
     from s3tracker.errors import InputError
 
-    with pytest.raises(InputError, match=message):
-        FineConfig.from_dict(config)
+    refused = {"dim must be an integer": {"name": "fine", "dim": 10**6},
+               "channels must be an integer": {"name": "fine", "channels": [8, 8, "x", 8, 8]},
+               "list of 5 integers": {"name": "fine", "channels": [8, 8]},
+               "radius must be an integer": {"name": "fine", "radius": True},
+               "must be a JSON object": [1],
+               "unknown or missing keys": {"name": "fine", "depth": 3}}
+    for message, config in refused.items():
+        with pytest.raises(InputError, match=message):
+            FineConfig.from_dict(config)
     assert FineConfig.from_dict(FineConfig().to_dict()) == FineConfig()
     net = FineNet(FineConfig(channels=(8, 8, 8, 8, 8), dim=16))
     assert net.config.approx_parameters() == sum(p.numel() for p in net.parameters())
