@@ -71,7 +71,7 @@ class ReplayTracker(Tracker):
 
 def dataset(args) -> Path:
     w, h = args.size
-    root = Path(args.data or f"data/stereo_eval_{w}x{h}_{args.clips}x{args.frames}")
+    root = Path(args.data or f"data/stereo_eval_{w}x{h}_{args.clips}x{args.frames}_seed{args.seed}")
     have = sorted(root.glob("synth_*/left/seq00")) if root.is_dir() else []
     if len(have) < args.clips:
         print(f"making {args.clips} stereo clips in {root} ...", file=sys.stderr)
@@ -147,7 +147,7 @@ def figures(folder: Path, clip, results: dict, n: int) -> None:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", help="stereo evaluation set (default data/stereo_eval_<W>x<H>_<clips>x<frames>)")
+    p.add_argument("--data", help="stereo evaluation set (default data/stereo_eval_<W>x<H>_<clips>x<frames>_seed<seed>)")
     p.add_argument("--clips", type=int, default=8)
     p.add_argument("--frames", type=int, default=48)
     p.add_argument("--size", type=parse_size, default=(1280, 1024))

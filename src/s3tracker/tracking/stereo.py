@@ -13,16 +13,17 @@ the right view along its row, by one of two stages:
 
 * `LearnedDisparity` (`s3`, the default): the learned matcher's fine stage (its features of
   the full-resolution views, 2 px per sample at 1280 wide), constrained to the epipolar row.
-  Coarse: at a point's first frame, and whenever it has no valid disparity from the previous
-  frame, the point's left descriptor is correlated with windows of right features laid
-  along its row over [0, `max_disparity`] and the best window wins; otherwise the previous
-  frame's disparity is the guess (one window; disparity changes slowly). Fine: the soft-
-  argmax along the window's centre row within a sample of its peak: sub-pixel. Left-right
-  consistency: the right match's descriptor is read back along the left row and must land
-  within `lr_threshold` samples of the point, else the disparity is invalid (NaN) and
-  `visible_right` False. (S3Net's own affinity, read along the row, was tried as the coarse
-  stage: its nodes are 32 px apart at 1280 wide and its median error was 22 px on the
-  stereo set, worse than the scan.)
+  Coarse: at a point's first frame, and whenever the previous frame's disparity (otherwise
+  the guess: one window around it) fails, a 3 x 3 block of the point's left features is
+  matched along its row in windows of right features laid over [0, `max_disparity`]; the
+  best-scoring window whose match passes the left-right check wins. Fine: the soft-argmax
+  of the block's mean cosine similarity along the row, within a sample of its peak: sub-
+  pixel. Left-right consistency: the right match's descriptor is read back along the left
+  row and must land within `lr_threshold` samples of the point, else the disparity is
+  invalid (NaN) and `visible_right` False. A temporal filter then moves the point's
+  disparity halfway to a new one that agrees with it within a sample (one that does not
+  restarts it). (S3Net's own affinity, read along the row, was tried as the coarse stage:
+  its nodes are 32 px apart at 1280 wide and its median error was 22 px on the stereo set.)
 * `SGBMDisparity` (`sgbm`, the classical peer): OpenCV's semi-global block matching over the
   whole rectified pair (with its own left-right check), read bilinearly at each point.
 
@@ -153,6 +154,24 @@ def read_map(d: np.ndarray, xy: np.ndarray, active: np.ndarray) -> np.ndarray:
     return out
 
 
+def _block_readout(block, window, scale, around: int = 1):
+    """Block matching with learned features along the centre row: block (n, C, k, k) left
+    features around the point, window (n, C, S, S) right features -> (offset (n,) samples
+    of the best match from the window's centre, soft-argmax within `around` samples of the
+    peak of the mean cosine similarity over the block, and that peak's logit (n,))."""
+    import torch
+
+    k, s = block.shape[-1], window.shape[-1]
+    a, c = k // 2, s // 2
+    rows = window[:, :, c - a:c + a + 1, :].unfold(3, k, 1)                      # (n, C, k, S-k+1, k)
+    logits = torch.einsum("ncyx,ncyjx->nj", block, rows) / (k * k) * scale
+    grid = torch.arange(logits.shape[1], dtype=logits.dtype, device=logits.device) + a - c
+    peak = logits.max(-1).values
+    best = grid[logits.argmax(-1)]
+    logits = logits.masked_fill((grid[None] - best[:, None]).abs() > around, float("-inf"))
+    return logits.softmax(-1) @ grid, peak
+
+
 def _row_readout(desc, rows, scale, around: int = 1):
     """desc (n, C); rows (n, C, S) features along a row -> (offset (n,) samples from the
     centre: soft-argmax within `around` samples of the peak, the peak's logit (n,), which is
@@ -173,10 +192,15 @@ class LearnedDisparity(DisparityStage):
     (coarse), read to sub-pixel in the best window, with a left-right check (see the
     module's notes). `tracker`: an `S3Tracker` whose fine network is used (the packaged one
     when None). `sample_step`: video px between feature samples (default the fine stage's
-    own, 2 px at 1280 wide)."""
+    own, 2 px at 1280 wide). `block`: side (samples) of the block of left features matched
+    (1: the point's descriptor alone). `smoothing`, `gate`: the temporal filter (1: none).
+    The defaults were chosen on two clips of seeds 1000-1001 at 1280x1024 (6 frames each):
+    block 3 and smoothing 0.5 took the median error at ground-truth positions from 0.80 to
+    0.67 px and the valid share from 92% to 97% (benchmarks/stereo.py reports seeds from 1004 on)."""
 
     def __init__(self, tracker=None, device: str = "cpu", max_disparity: float | None = None,
-                 lr_threshold: float = 1.0, sample_step: float | None = None):
+                 lr_threshold: float = 1.0, sample_step: float | None = None, smoothing: float = 0.5,
+                 gate: float = 1.0, block: int = 3):
         import torch
 
         from s3tracker.tracking.s3 import S3Tracker
@@ -187,6 +211,7 @@ class LearnedDisparity(DisparityStage):
             raise InputError("the learned disparity needs the fine stage (weights/fine.safetensors)")
         self.fine, self.device = tracker.fine, tracker.device
         self.max_disparity, self.lr_threshold, self.sample_step = max_disparity, lr_threshold, sample_step
+        self.smoothing, self.gate, self.block = smoothing, gate, block
         self.prev: np.ndarray | None = None            # (N,) last valid column offsets, NaN = none
         self.scans = 0                                 # frames on which some point needed the full scan
         self._torch = torch
@@ -211,6 +236,35 @@ class LearnedDisparity(DisparityStage):
         feats = self.fine.net(patches.contiguous(memory_format=torch.channels_last))
         return feats[..., MARGIN:MARGIN + s, MARGIN:MARGIN + s]
 
+    def _windows(self, rt, pts: np.ndarray, desc, lf, offs: np.ndarray, step: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Match points (n, 2) in windows at column offsets offs (n, m) (NaN: no window) ->
+        (right columns (n,), consistent (n,) bool): per point the best-scoring window whose
+        match passes the left-right check (NaN and False where none does)."""
+        torch = self._torch
+        from s3tracker.model.fine import sample_descriptors
+
+        r, b = self.fine.radius, self.fine.back_radius
+        rows, cols = np.nonzero(np.isfinite(offs))
+        centres = np.stack([pts[rows, 0] - offs[rows, cols], pts[rows, 1]], 1)
+        fmap = self._features(rt, centres, r, step)
+        rsel = torch.from_numpy(rows).to(self.device)
+        if self.block > 1:
+            a = self.block // 2
+            off, score = _block_readout(lf[rsel][:, :, b - a:b + a + 1, b - a:b + a + 1], fmap, self.fine.net.scale)
+        else:
+            off, score = _row_readout(desc[rsel], fmap[:, :, r, :], self.fine.net.scale)
+        rdesc = sample_descriptors(fmap, torch.stack([off, torch.zeros_like(off)], 1))
+        back, _ = _row_readout(rdesc, lf[rsel][:, :, b, :], self.fine.net.scale)   # left-right check
+        good = (back.abs() <= self.lr_threshold).cpu().numpy()
+        best = np.full(offs.shape, -np.inf, np.float32)
+        best[rows[good], cols[good]] = score.cpu().numpy()[good]
+        xr_all = np.full(offs.shape, np.nan, np.float32)
+        xr_all[rows, cols] = centres[:, 0] + off.cpu().numpy() * step
+        pick = best.argmax(1)
+        ok = np.isfinite(best[np.arange(len(pts)), pick])
+        return np.where(ok, xr_all[np.arange(len(pts)), pick], np.nan), ok
+
     def __call__(self, left, right, xy, active):
         torch = self._torch
         n = len(xy)
@@ -219,50 +273,42 @@ class LearnedDisparity(DisparityStage):
         out = np.full(n, np.nan, np.float32)
         idx = np.flatnonzero(active & np.isfinite(xy).all(1))
         if not len(idx):
+            self.prev[:] = np.nan
             return out
         W = left.shape[1]
         step = self.sample_step or self.fine.step(W)
         r, b = self.fine.radius, self.fine.back_radius
         dmax = self.max_disparity or default_max_disparity(W)
+        span = 2 * r * step                                                # one window, px
+        scan = (np.arange(int(math.ceil((dmax + step) / span))) + 0.5) * span
         with torch.inference_mode():
             lt, rt = self._tensor(left), self._tensor(right)
             pts = xy[idx].astype(np.float32)
-            lf = self._features(lt, pts, b, step)                        # (n, C, 2b+1, 2b+1) left windows
+            lf = self._features(lt, pts, b, step)                          # (n, C, 2b+1, 2b+1) left windows
             desc = lf[:, :, b, b].contiguous()
             guess = self.prev[idx]
-            need = ~np.isfinite(guess)
-            # coarse: windows along the row covering [0, dmax] where there is no guess
-            span = 2 * r * step
-            scan = (np.arange(int(math.ceil((dmax + step) / span))) + 0.5) * span
-            offs = np.full((len(idx), len(scan) if need.any() else 1), np.nan, np.float32)
+            xr = np.full(len(idx), np.nan, np.float32)
+            ok = np.zeros(len(idx), bool)
+            have = np.isfinite(guess)
+            if have.any():                                                 # one window around the guess
+                xr[have], ok[have] = self._windows(rt, pts[have], desc[torch.from_numpy(have).to(self.device)],
+                                                   lf[torch.from_numpy(have).to(self.device)], guess[have, None],
+                                                   step)
+            need = ~ok                                                     # no guess, or it failed: scan the row
             if need.any():
-                offs[need] = scan
-            offs[~need, 0] = guess[~need]                                # one window around the guess
-            self.scans += int(need.any())
-            keep = np.isfinite(offs)
-            rows, cols = np.nonzero(keep)
-            centres = np.stack([pts[rows, 0] - offs[rows, cols], pts[rows, 1]], 1)
-            fmap = self._features(rt, centres, r, step)
-            off, score = _row_readout(desc[torch.from_numpy(rows).to(self.device)], fmap[:, :, r, :],
-                                      self.fine.net.scale)
-            best = np.full(offs.shape, -np.inf, np.float32)
-            best[rows, cols] = score.cpu().numpy()
-            xr_all = np.full(offs.shape, np.nan, np.float32)
-            xr_all[rows, cols] = centres[:, 0] + off.cpu().numpy() * step
-            pick = best.argmax(1)
-            sel = torch.from_numpy(np.flatnonzero(keep.ravel()).searchsorted(
-                np.arange(len(idx)) * offs.shape[1] + pick)).to(self.device)   # the chosen window per point
-            xr = xr_all[np.arange(len(idx)), pick]
-            # left-right check: the right match's descriptor read back along the left row
-            from s3tracker.model.fine import sample_descriptors
-
-            o = off[sel]
-            rdesc = sample_descriptors(fmap[sel], torch.stack([o, torch.zeros_like(o)], 1))
-            back, _ = _row_readout(rdesc, lf[:, :, b, :], self.fine.net.scale)
-            ok = (back.abs() <= self.lr_threshold).cpu().numpy()
+                self.scans += 1
+                sel = torch.from_numpy(need).to(self.device)
+                xr[need], ok[need] = self._windows(rt, pts[need], desc[sel], lf[sel],
+                                                   np.broadcast_to(scan, (int(need.sum()), len(scan))).copy(), step)
         found = (pts[:, 0] - xr).astype(np.float32)
         ok &= np.isfinite(found) & (found >= min_disparity(W)) & (found <= dmax + step)
+        # temporal filter: a disparity that agrees with the point's filtered one (within
+        # `gate` samples) moves it by `smoothing`; one that does not restarts it
+        prev = self.prev[idx]
+        near = ok & np.isfinite(prev) & (np.abs(found - prev) <= self.gate * step)
+        found = np.where(near, prev + self.smoothing * (found - prev), found).astype(np.float32)
         out[idx[ok]] = found[ok]
+        self.prev[:] = np.nan
         self.prev[idx] = np.where(ok, found, np.nan)
         return out
 
