@@ -104,39 +104,14 @@ def test_generator_legacy_format():
 
 
 def _surgt_yaml(path, T="[ -4.1, 0.02, 0.1 ]"):
-    path.write_text(f"""%YAML:1.0
----
-R: !!opencv-matrix
-   rows: 3
-   cols: 3
-   dt: d
-   data: [ 0.9999, -0.0010, 0.0141, 0.0010, 1.0, 0.0002, -0.0141, -0.0002, 0.9999 ]
-T: !!opencv-matrix
-   rows: 1
-   cols: 3
-   dt: d
-   data: {T}
-M1: !!opencv-matrix
-   rows: 3
-   cols: 3
-   dt: d
-   data: [ 1035.3, 0., 596.9, 0., 1035.3, 520.3, 0., 0., 1. ]
-D1: !!opencv-matrix
-   rows: 1
-   cols: 5
-   dt: d
-   data: [ -0.35, 0.5, 0.0, 0.0, -0.3 ]
-M2: !!opencv-matrix
-   rows: 3
-   cols: 3
-   dt: d
-   data: [ 1035.3, 0., 688.5, 0., 1035.3, 517.1, 0., 0., 1. ]
-D2: !!opencv-matrix
-   rows: 1
-   cols: 5
-   dt: d
-   data: [ -0.33, 0.4, 0.0, 0.0, -0.2 ]
-""")
+    mats = {"R": (3, 3, "[ 0.9999, -0.0010, 0.0141, 0.0010, 1.0, 0.0002, -0.0141, -0.0002, 0.9999 ]"),
+            "T": (1, 3, T), "M1": (3, 3, "[ 1035.3, 0., 596.9, 0., 1035.3, 520.3, 0., 0., 1. ]"),
+            "D1": (1, 5, "[ -0.35, 0.5, 0.0, 0.0, -0.3 ]"),
+            "M2": (3, 3, "[ 1035.3, 0., 688.5, 0., 1035.3, 517.1, 0., 0., 1. ]"),
+            "D2": (1, 5, "[ -0.33, 0.4, 0.0, 0.0, -0.2 ]")}
+    body = "".join(f"{k}: !!opencv-matrix\n   rows: {r}\n   cols: {c}\n   dt: d\n   data: {d}\n"
+                   for k, (r, c, d) in mats.items())
+    path.write_text("%YAML:1.0\n---\n" + body)
 
 
 def test_surgt_calibration_matches_surgt_maps(tmp_path):

@@ -228,25 +228,25 @@ class Rectification:
         out[~ok] = np.nan
         return out
 
+    def _side(self, right: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        c = self.calibration
+        return (c.K2, c.D2, self.R2, self.cx_right) if right else (c.K1, c.D1, self.R1, self.cx_left)
+
     def left_to_rectified(self, xy: np.ndarray) -> np.ndarray:
         """Original left pixels (N, 2) -> rectified left pixels (N, 2) float64."""
-        c = self.calibration
-        return self._to_rect(xy, c.K1, c.D1, self.R1, self.cx_left)
+        return self._to_rect(xy, *self._side(False))
 
     def right_to_rectified(self, xy: np.ndarray) -> np.ndarray:
         """Original right pixels (N, 2) -> rectified right pixels (N, 2) float64."""
-        c = self.calibration
-        return self._to_rect(xy, c.K2, c.D2, self.R2, self.cx_right)
+        return self._to_rect(xy, *self._side(True))
 
     def rectified_to_left(self, xy: np.ndarray) -> np.ndarray:
         """Rectified left pixels (N, 2) -> original left pixels (N, 2) float64 (NaN stays NaN)."""
-        c = self.calibration
-        return self._from_rect(xy, c.K1, c.D1, self.R1, self.cx_left)
+        return self._from_rect(xy, *self._side(False))
 
     def rectified_to_right(self, xy: np.ndarray) -> np.ndarray:
-        """Rectified right pixels (N, 2) -> original right pixels (N, 2) float64."""
-        c = self.calibration
-        return self._from_rect(xy, c.K2, c.D2, self.R2, self.cx_right)
+        """Rectified right pixels (N, 2) -> original right pixels (N, 2) float64 (NaN stays NaN)."""
+        return self._from_rect(xy, *self._side(True))
 
     def disparity(self, x_left: np.ndarray, x_right: np.ndarray) -> np.ndarray:
         """Rectified columns -> disparity px, (x_l - cx_l) - (x_r - cx_r)."""
