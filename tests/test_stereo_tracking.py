@@ -67,3 +67,17 @@ def test_stereo_refused_without_right_view(clip, tmp_path, capsys):
         open_stereo(tmp_path)
     assert main(["evaluate", str(root), "--tracker", "zero", "--3d", "--json", str(tmp_path / "e.json")]) == 2
     assert "--3d needs the right view" in capsys.readouterr().err
+
+
+def test_evaluate_3d_writes_json_and_positions(clip, tmp_path):
+    import json
+
+    out = tmp_path / "e.json"
+    assert main(["evaluate", str(clip.parent.parent), "--tracker", "zero", "--3d", "--disparity", "sgbm",
+                 "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["stir3d"]["acc"]) == {"2", "4", "8", "16", "32"} and r["disparity"] == "sgbm"
+    assert r["stir3d_control"]["n_points"] >= 1 and r["dense3d"]["n"] >= 1
+    pos = json.loads((tmp_path / "e_positions3d.json").read_text())
+    (key, pts), = pos.items()
+    assert key.endswith("left/seq00") and all(len(p) == 3 for p in pts)
