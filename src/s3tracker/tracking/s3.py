@@ -136,7 +136,8 @@ class S3Tracker(Tracker):
 
     def __init__(self, checkpoint: str | Path | None = None, *, device: str = "cpu",
                  visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
-                 options: S3Options = S3Options(), model: S3Net | None = None, fine_net=None):
+                 options: S3Options = S3Options(), model: S3Net | None = None,
+                 fine_net: torch.nn.Module | None = None):
         if not isinstance(options, S3Options):
             raise InputError(f"options must be an S3Options, got {type(options).__name__}")
         if device.startswith("cuda") and not torch.cuda.is_available():
