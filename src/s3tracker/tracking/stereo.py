@@ -20,10 +20,14 @@ the right view along its row, by one of two stages:
   of the block's mean cosine similarity along the row, within a sample of its peak: sub-
   pixel. Left-right consistency: the right match's descriptor is read back along the left
   row and must land within `lr_threshold` samples of the point, else the disparity is
-  invalid (NaN) and `visible_right` False. A temporal filter then moves the point's
-  disparity halfway to a new one that agrees with it within a sample (one that does not
-  restarts it). (S3Net's own affinity, read along the row, was tried as the coarse stage:
-  its nodes are 32 px apart at 1280 wide and its median error was 22 px on the stereo set.)
+  invalid (NaN) and `visible_right` False. Smooth-surface check: a plane d = a + b x + c y
+  is fitted robustly to the frame's consistent disparities; a point more than
+  `surface_tol` samples from it is re-read in one window at the plane's prediction and
+  dropped if it still disagrees (this removes most false matches 40-70 px away). A
+  temporal filter then moves a point's disparity a quarter of the way to a new one within
+  3 samples of it (one further off restarts it). (S3Net's own affinity, read along the
+  row, was tried as the coarse stage: its nodes are 32 px apart at 1280 wide and its
+  median error was 22 px on the stereo set.)
 * `SGBMDisparity` (`sgbm`, the classical peer): OpenCV's semi-global block matching over the
   whole rectified pair (with its own left-right check), read bilinearly at each point.
 
@@ -187,20 +191,44 @@ def _row_readout(desc, rows, scale, around: int = 1):
     return logits.softmax(-1) @ grid, peak
 
 
+def surface_outliers(xy: np.ndarray, d: np.ndarray, tol: float, min_points: int = 6, iterations: int = 4
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Disparities d (n,) of points xy (n, 2) against a plane d = a + b x + c y fitted to
+    the consistent ones (tissue is a smooth surface: disparity varies slowly across the
+    frame) -> (outlier (n,) bool, the plane's prediction (n,)). Fitted by least squares
+    on the points within `tol` px of the current fit, starting from the median; with fewer
+    than `min_points` finite values nothing is an outlier and the prediction is NaN."""
+    ok = np.isfinite(d)
+    pred = np.full(len(d), np.nan)
+    if ok.sum() < min_points:
+        return np.zeros(len(d), bool), pred
+    A = np.concatenate([np.ones((len(d), 1)), np.asarray(xy, np.float64)], 1)
+    pred = np.full(len(d), float(np.median(d[ok])))
+    for _ in range(iterations):
+        inl = ok & (np.abs(d - pred) <= (tol if _ else 3 * tol))
+        if inl.sum() < 3:
+            break
+        coef, *_ = np.linalg.lstsq(A[inl], d[inl], rcond=None)
+        pred = A @ coef
+    return ok & (np.abs(d - pred) > tol), pred
+
+
 class LearnedDisparity(DisparityStage):
     """The learned disparity: the fine stage's features scanned along the epipolar row
     (coarse), read to sub-pixel in the best window, with a left-right check (see the
     module's notes). `tracker`: an `S3Tracker` whose fine network is used (the packaged one
     when None). `sample_step`: video px between feature samples (default the fine stage's
     own, 2 px at 1280 wide). `block`: side (samples) of the block of left features matched
-    (1: the point's descriptor alone). `smoothing`, `gate`: the temporal filter (1: none).
-    The defaults were chosen on two clips of seeds 1000-1001 at 1280x1024 (6 frames each):
-    block 3 and smoothing 0.5 took the median error at ground-truth positions from 0.80 to
-    0.67 px and the valid share from 92% to 97% (benchmarks/stereo.py reports seeds from 1004 on)."""
+    (1: the point's descriptor alone). `surface_tol` (samples): the smooth-surface check's
+    tolerance. `smoothing`, `gate` (samples): the temporal filter (smoothing 1: none).
+    Defaults chosen on one validation clip (seed 900, 1280x1024, 16 frames, 48 points), at
+    ground-truth left positions: block 3 (from 1), the surface check and the filter at 0.25
+    within 3 samples took the median error from 0.80 to 0.43 px and the share over 2 px from
+    25% to 7%, the valid share from 96% to 90%."""
 
     def __init__(self, tracker=None, device: str = "cpu", max_disparity: float | None = None,
-                 lr_threshold: float = 1.0, sample_step: float | None = None, smoothing: float = 0.5,
-                 gate: float = 1.0, block: int = 3):
+                 lr_threshold: float = 1.0, sample_step: float | None = None, smoothing: float = 0.25,
+                 gate: float = 3.0, block: int = 3, surface_tol: float = 4.0):
         import torch
 
         from s3tracker.tracking.s3 import S3Tracker
@@ -211,7 +239,7 @@ class LearnedDisparity(DisparityStage):
             raise InputError("the learned disparity needs the fine stage (weights/fine.safetensors)")
         self.fine, self.device = tracker.fine, tracker.device
         self.max_disparity, self.lr_threshold, self.sample_step = max_disparity, lr_threshold, sample_step
-        self.smoothing, self.gate, self.block = smoothing, gate, block
+        self.smoothing, self.gate, self.block, self.surface_tol = smoothing, gate, block, surface_tol
         self.prev: np.ndarray | None = None            # (N,) last valid column offsets, NaN = none
         self.scans = 0                                 # frames on which some point needed the full scan
         self._torch = torch
@@ -300,8 +328,18 @@ class LearnedDisparity(DisparityStage):
                 sel = torch.from_numpy(need).to(self.device)
                 xr[need], ok[need] = self._windows(rt, pts[need], desc[sel], lf[sel],
                                                    np.broadcast_to(scan, (int(need.sum()), len(scan))).copy(), step)
-        found = (pts[:, 0] - xr).astype(np.float32)
-        ok &= np.isfinite(found) & (found >= min_disparity(W)) & (found <= dmax + step)
+            found = (pts[:, 0] - xr).astype(np.float32)
+            ok &= np.isfinite(found) & (found >= min_disparity(W)) & (found <= dmax + step)
+            # smooth-surface check: a match far from the plane through the others is re-read
+            # in one window at the plane's prediction, and dropped if it still disagrees
+            tol = self.surface_tol * step
+            bad, plane = surface_outliers(pts, np.where(ok, found, np.nan), tol)
+            if bad.any():
+                sel = torch.from_numpy(bad).to(self.device)
+                x2, ok2 = self._windows(rt, pts[bad], desc[sel], lf[sel], plane[bad, None].astype(np.float32), step)
+                f2 = pts[bad, 0] - x2
+                ok2 &= np.isfinite(f2) & (np.abs(f2 - plane[bad]) <= tol)
+                found[bad], ok[bad] = np.where(ok2, f2, np.nan), ok2
         # temporal filter: a disparity that agrees with the point's filtered one (within
         # `gate` samples) moves it by `smoothing`; one that does not restarts it
         prev = self.prev[idx]
