@@ -81,3 +81,18 @@ def test_evaluate_3d_writes_json_and_positions(clip, tmp_path):
     pos = json.loads((tmp_path / "e_positions3d.json").read_text())
     (key, pts), = pos.items()
     assert key.endswith("left/seq00") and all(len(p) == 3 for p in pts)
+
+
+def test_surface_outliers_on_a_plane():
+    from s3tracker.tracking.stereo import surface_outliers
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0, 1280, (20, 2))
+    d = 60 + 0.01 * xy[:, 0] - 0.02 * xy[:, 1]
+    d[3] += 45.0                                                  # a false match
+    d[7] = np.nan                                                 # no disparity
+    bad, pred = surface_outliers(xy, d, tol=8.0)
+    assert bad.tolist() == [i == 3 for i in range(20)]
+    np.testing.assert_allclose(pred[3], d[3] - 45.0, atol=1e-6)
+    few, p = surface_outliers(xy[:4], d[:4], tol=8.0)
+    assert not few.any() and np.isnan(p).all()
