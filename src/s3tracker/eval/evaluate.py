@@ -73,6 +73,8 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
     if three_d:
         from s3tracker.eval.stir3d import Stereo3D
 
+        for clip in clips:             # refuse a clip without a right view before loading networks
+            Stereo3D.check(clip)
         stereo = Stereo3D(tracker, disparity, (tracker_options or {}).get("device", "cpu"))
     for out in (json_path, positions_path(json_path)) + ((positions3d_path(json_path),) if three_d else ()):
         check_writable(out)           # fail before the long work if an output cannot be written

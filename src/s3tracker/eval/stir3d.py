@@ -164,11 +164,16 @@ class Stereo3D:
         self.fallbacks = 0
         self.unscored = 0
 
+    @staticmethod
+    def check(clip) -> None:
+        """`InputError` unless the clip has a right view and a calib.json."""
+        if clip.right_video is None or clip.calib is None:
+            raise InputError(f"{clip.seq_dir}: --3d needs the right view (right/seqNN/frames/*.mp4) and calib.json")
+
     def rectification(self, clip, width: int, height: int) -> Rectification:
         from s3tracker.data.stereo import stir_calibration
 
-        if clip.right_video is None or clip.calib is None:
-            raise InputError(f"{clip.seq_dir}: --3d needs the right view (right/seqNN/frames/*.mp4) and calib.json")
+        self.check(clip)
         return stir_calibration(clip.calib, str(clip.seq_dir.parent.parent / "calib.json")).rectification(width, height)
 
     def track(self, clip, video, queries: np.ndarray, progress: bool = False):
