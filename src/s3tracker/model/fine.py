@@ -169,11 +169,13 @@ class FineMatcher:
         return video_width / self.net.config.width
 
     @torch.inference_mode()
-    def features(self, frame: torch.Tensor, centres: torch.Tensor, radius: int) -> torch.Tensor:
+    def features(self, frame: torch.Tensor, centres: torch.Tensor, radius: int, step: float | None = None
+                 ) -> torch.Tensor:
         """frame (1, 3, H, W) in [0, 1]; centres (n, 2) px -> (n, C, 2 radius + 1, 2 radius + 1)
-        features of the windows centred on them."""
+        features of the windows centred on them, sampled every `step` video px (default
+        `self.step`, the training scale)."""
         s = 2 * radius + 1
-        patches = extract_patches(frame, centres, s + 2 * MARGIN, self.step(frame.shape[-1]))
+        patches = extract_patches(frame, centres, s + 2 * MARGIN, step or self.step(frame.shape[-1]))
         feats = self.net(patches.contiguous(memory_format=torch.channels_last))    # ~1.8x faster on CPU
         return feats[..., MARGIN:MARGIN + s, MARGIN:MARGIN + s].contiguous()
 

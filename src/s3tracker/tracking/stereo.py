@@ -252,18 +252,6 @@ class LearnedDisparity(DisparityStage):
         t = self._torch
         return t.from_numpy(np.ascontiguousarray(frame)).to(self.device).permute(2, 0, 1)[None].float() / 255.0
 
-    def _features(self, frame, centres: np.ndarray, radius: int, step: float):
-        """Fine features (n, C, 2 radius + 1, 2 radius + 1) of windows centred on centres (n, 2) px."""
-        from s3tracker.model.fine import MARGIN
-        from s3tracker.model.visibility import extract_patches
-
-        torch = self._torch
-        s = 2 * radius + 1
-        c = torch.from_numpy(np.ascontiguousarray(centres, np.float32)).to(self.device)
-        patches = extract_patches(frame, c, s + 2 * MARGIN, step)
-        feats = self.fine.net(patches.contiguous(memory_format=torch.channels_last))
-        return feats[..., MARGIN:MARGIN + s, MARGIN:MARGIN + s]
-
     def _windows(self, rt, pts: np.ndarray, desc, lf, offs: np.ndarray, step: float
                  ) -> tuple[np.ndarray, np.ndarray]:
         """Match points (n, 2) in windows at column offsets offs (n, m) (NaN: no window) ->
@@ -275,7 +263,7 @@ class LearnedDisparity(DisparityStage):
         r, b = self.fine.radius, self.fine.back_radius
         rows, cols = np.nonzero(np.isfinite(offs))
         centres = np.stack([pts[rows, 0] - offs[rows, cols], pts[rows, 1]], 1)
-        fmap = self._features(rt, centres, r, step)
+        fmap = self.fine.features(rt, torch.from_numpy(centres.astype(np.float32)).to(self.device), r, step)
         rsel = torch.from_numpy(rows).to(self.device)
         if self.block > 1:
             a = self.block // 2
@@ -312,7 +300,7 @@ class LearnedDisparity(DisparityStage):
         with torch.inference_mode():
             lt, rt = self._tensor(left), self._tensor(right)
             pts = xy[idx].astype(np.float32)
-            lf = self._features(lt, pts, b, step)                          # (n, C, 2b+1, 2b+1) left windows
+            lf = self.fine.features(lt, torch.from_numpy(pts).to(self.device), b, step)    # (n, C, 2b+1, 2b+1) left windows
             desc = lf[:, :, b, b].contiguous()
             guess = self.prev[idx]
             xr = np.full(len(idx), np.nan, np.float32)
