@@ -621,12 +621,12 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(tmp_path, monkeypa
     path = save_checkpoint(tmp_path / "checkpoint.safetensors", TINY, net.state_dict(), meta={"step": 1})
     before = path.read_bytes()
 
-    def full_disk(tensors, filename, metadata=None):
+    def full_disk(tensors, filename, metadata):
         with open(filename, "wb") as f:
             f.write(b"\x00" * 1000)                  # a part was written when the disk filled up
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(ckpt_mod, "save_file", full_disk)
+    monkeypatch.setattr(ckpt_mod, "write_safetensors", full_disk)
     with torch.no_grad():
         for p in net.parameters():
             p.add_(1.0)
@@ -643,16 +643,16 @@ def test_disk_full_while_saving_keeps_the_previous_checkpoint(tmp_path, monkeypa
 
 def test_disk_full_during_training_is_one_line_and_keeps_the_last_checkpoint(moving_video, tmp_path, monkeypatch,
                                                                             capsys):
-    real_save = ckpt_mod.save_file
+    real_save = ckpt_mod.write_safetensors
     calls = []
 
-    def fills_up(tensors, filename, metadata=None):
+    def fills_up(tensors, filename, metadata):
         calls.append(filename)
         if len(calls) > 2:                           # step 1 saves two files; step 2 finds the disk full
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return real_save(tensors, filename, metadata=metadata)
+        return real_save(tensors, filename, metadata)
 
-    monkeypatch.setattr(ckpt_mod, "save_file", fills_up)
+    monkeypatch.setattr(ckpt_mod, "write_safetensors", fills_up)
     run = tmp_path / "run"
     rc = main(_train_args(moving_video, run, 4))
     err = capsys.readouterr().err.strip().splitlines()

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, safe_open, save_file
+from safetensors.torch import load_file, safe_open, save
 
 from s3tracker.errors import InputError, atomic_output
 from s3tracker.model.config import ModelConfig
@@ -27,7 +27,10 @@ FORMAT_VERSION = 1
 def save_checkpoint(path: str | os.PathLike, config: ModelConfig, model_state: dict[str, torch.Tensor],
                     kind: str = "s3net", extra: dict[str, torch.Tensor] | None = None,
                     meta: dict | None = None) -> Path:
-    """Write atomically: a crash or a full disk leaves any previous file at `path` intact."""
+    """Write atomically: a crash or a full disk leaves any previous file at `path` intact.
+    The bytes are serialised in memory and written to `atomic_output`'s temporary, whose
+    name a resumed run knows to remove (safetensors' `save_file` would add a temporary of
+    its own, `.tmpXXXXXX`, that a kill mid-save leaves behind)."""
     tensors = {f"model.{k}": v.detach().contiguous().cpu() for k, v in model_state.items()}
     for k, v in (extra or {}).items():
         tensors[k] = v.detach().contiguous().cpu()
@@ -36,10 +39,17 @@ def save_checkpoint(path: str | os.PathLike, config: ModelConfig, model_state: d
     path = Path(path)
     try:
         with atomic_output(path) as tmp:
-            save_file(tensors, str(tmp), metadata=metadata)
+            write_safetensors(tensors, tmp, metadata)
     except OSError as exc:
         raise InputError(f"cannot write checkpoint {path}: {exc.strerror or exc}") from None
     return path
+
+
+def write_safetensors(tensors: dict[str, torch.Tensor], filename: str | os.PathLike, metadata: dict) -> None:
+    """`safetensors.torch.save_file` without its own temporary file: serialise, then write."""
+    data = save(tensors, metadata=metadata)
+    with open(filename, "wb") as f:
+        f.write(data)
 
 
 def read_checkpoint(path: str | os.PathLike, kind: str = "s3net", config_type: type = ModelConfig
