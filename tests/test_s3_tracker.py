@@ -167,3 +167,53 @@ def test_refinement_takes_its_lucas_kanade_settings_from_the_options():
     assert not np.array_equal(base, other)
     with pytest.raises(InputError):
         LKSettings(win_size=1)
+
+
+def _session(**options):
+    tracker = tiny_tracker(**options)
+    session = tracker.online(np.zeros((1, 3)))
+    session.width = 640
+    return session
+
+
+def test_carried_points_move_with_the_weighted_median_of_their_neighbours():
+    s = _session(support_sigma=0.2)                              # sigma = 128 px
+    old = np.array([[100, 100], [140, 100], [100, 140], [140, 140], [120, 120]], np.float32)
+    new = old + np.array([5.0, -2.0], np.float32)
+    new[4] += [40, 40]                                           # one neighbour dragged by an instrument
+    at = np.array([[120, 110], [600, 600]], np.float32)
+    out = s._carried(old, new, np.ones(5, bool), at)
+    np.testing.assert_allclose(out[0], at[0] + [5, -2])           # the median ignores the outlier
+    assert np.isnan(out[1]).all()                                 # no neighbour within reach: no support
+    moved = np.array([True, True, True, True, False])             # only points that stayed visible carry
+    np.testing.assert_allclose(s._carried(old, new, moved, at[:1]), at[:1] + [5, -2])
+
+
+def test_carried_can_leave_each_point_out():
+    s = _session(support_sigma=0.2)
+    old = np.array([[100, 100], [110, 100], [120, 100]], np.float32)
+    new = old + [[3, 0], [3, 0], [30, 0]]
+    out = s._carried(old, new, np.ones(3, bool), old, exclude_self=True)
+    np.testing.assert_allclose(out[2], old[2] + [3, 0])           # the third is predicted by the other two
+    alone = s._carried(old[:1], new[:1], np.ones(1, bool), old[:1], exclude_self=True)
+    assert np.isnan(alone).all()                                  # a lone point has nobody to follow
+
+
+@pytest.mark.slow
+def test_neighbours_carry_occluded_points_and_they_are_found_again():
+    # a grey instrument covers a band of the moving texture on frames 4..9; points outside
+    # it keep moving, so the hidden ones are carried with them and found again after it
+    step = 2.0
+    box = lambda t: (60, 0, 110, 128) if 4 <= t <= 9 else None
+    frames = shifting(16, step=step, occlude=box)
+    xs, ys = np.meshgrid([20, 40, 70, 85, 115, 125], [40, 64, 90])
+    q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    truth = q[:, 1:] + np.array([step * 15, 0])
+    under = (q[:, 1] >= 70) & (q[:, 1] <= 85)                    # passes under the instrument
+    tracks, visible = make_tracker("s3").track(frames, q)
+    assert (~visible[5:9][:, under]).any(axis=0).all()            # each is judged hidden for a while
+    assert visible[-1, under].all()                               # and visible again after it
+    err = np.linalg.norm(tracks[-1] - truth, axis=1)
+    assert err.max() < 3.0, err
+    alone, _ = make_tracker("s3", support=False).track(frames, q)
+    assert np.linalg.norm(alone[-1] - truth, axis=1)[under].mean() > err[under].mean()

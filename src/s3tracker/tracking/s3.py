@@ -25,7 +25,18 @@ random-walk flow at its position (`model.matching.flow_at`): the coarse match. T
       is lost below `classifier_threshold` (0.5); a hidden point is visible again only at
       `refind_threshold` (0.97), a hysteresis that keeps the edge of an occluder from
       passing for the point.
-3. Rollback: a point judged hidden keeps an anchor, its last visible frame (encoding,
+3. Neighbour support (`support`; `docs/fine_stage.md`): tissue moves smoothly, so the
+   points tracked together support each other. A visible point's fine search is centred
+   where the weighted median of its neighbours' coarse matches carries it (weights
+   exp(-d^2 / 2 sigma^2), sigma = `support_sigma` (0.2) x the frame width), so an
+   instrument that drags a few coarse matches drags no point with it; a point whose fine
+   match leaves the motion of its neighbours by more than `slip_threshold` (3) samples has
+   slipped onto a look-alike and is put where they carry it. A hidden point is carried by
+   its visible neighbours and searched for there on every frame (both references, the same
+   two checks at `refind_threshold`): it is re-found where it reappears, and its reported
+   position while hidden is where the tissue took it, not where a chained match drifted.
+4. Rollback, for hidden points without support (a lone point, or all its neighbours
+   hidden): it keeps an anchor, its last visible frame (encoding,
    grey image) and its position there. On later frames it is matched from the anchor
    directly (anchor -> current frame by the coarse walk, then the fine stage from its
    query-frame reference, with the same cycle check and classifier), and it is
@@ -40,7 +51,8 @@ At most `max_anchors` (2) anchor frames are kept (memory and time stay bounded, 
 the video's length); when more are needed, the points of the oldest anchor give up
 re-finding and stay on their chained tracks, hidden until these pass `refind_threshold`.
 The defaults were chosen on validation clips (seeds 900-905 at 1280x1024,
-`benchmarks/tune_visibility.py`), never on the evaluation seeds.
+`benchmarks/tune_visibility.py`; the support settings also on `endonerf_pulling.mp4` in
+`benchmarks/real_occlusion.py`), never on the evaluation seeds or the held-out real clip.
 """
 
 from __future__ import annotations
@@ -78,6 +90,10 @@ def default_checkpoint() -> Path:
     return path
 
 
+SUPPORT_WEIGHT = 1.0
+"""A point has support when its neighbours' weights (`S3Session._support_weights`) sum to at
+least this: about one neighbour within a sigma."""
+
 REFINE_LK = LKSettings(win_size=21, max_level=1, max_iter=20, eps=0.03)
 """The refinement's Lucas-Kanade solve: one pyramid level (the coarse match is already within
 a node), at most 20 iterations or 0.03 px, started from the coarse match."""
@@ -95,8 +111,10 @@ class S3Options:
     Refinement: max_refine (coarse nodes a refined point may move from its coarse match), lk.
     Visibility: cycle_threshold (working-resolution px, without the fine stage),
     classifier_threshold (a visible point is lost below it), refind_threshold (a hidden point
-    is visible again at it). Rollback: refind_every (frames between re-finding tries per
-    anchor, >= 1), max_anchors (anchor frames kept, >= 0)."""
+    is visible again at it). Neighbour support: support, support_sigma (x frame width),
+    slip_threshold (fine samples; 0: no slip check). Rollback (points without support):
+    refind_every (frames between re-finding tries per anchor, >= 1), max_anchors (anchor
+    frames kept, >= 0)."""
 
     visibility: bool = True
     fine: bool = True
@@ -113,6 +131,9 @@ class S3Options:
     refind_threshold: float = 0.97
     refind_every: int = 2
     max_anchors: int = 2
+    support: bool = True
+    support_sigma: float = 0.2
+    slip_threshold: float = 3.0
 
     def __post_init__(self):
         if self.refind_every < 1 or self.max_anchors < 0:
@@ -259,16 +280,20 @@ class S3Session(OnlineSession):
         return xy.cpu().numpy().astype(np.float32), fb.cpu().numpy()
 
     def _match(self, g0: torch.Tensor, g1: torch.Tensor, gray0: np.ndarray, gray1: np.ndarray,
-               start: np.ndarray, idx: np.ndarray, chained: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               start: np.ndarray, idx: np.ndarray, chained: bool = True, guess: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Track points idx from `start` (n, 2) in frame 0 of a pair (the previous frame when
         `chained`, else an anchor) to frame 1 -> (positions (n, 2), consistent (n,) bool,
-        probability (n,) float). Consistent: inside the frame and (with visibility on) the
+        probability (n,) float). `guess` (n, 2) px, NaN rows allowed: where the fine stage
+        searches instead of the coarse match. Consistent: inside the frame and (with visibility on) the
         fine stage's forward-backward error is at most `fine_threshold` samples, or, without
         a fine stage, the reverse coarse track returns within `cycle_threshold` working-
         resolution pixels of `start`. Probability: the classifier's that the point is visible
         at its new position (1 without a classifier or with visibility off)."""
         with self.timer("matching"):
             coarse = start + self._flow(g0, g1, start)
+        if guess is not None:
+            coarse = np.where(np.isfinite(guess), guess, coarse).astype(np.float32)
         fb = None
         if self.tk.fine is not None and len(idx):
             coarse, fb = self._fine(idx, coarse, chained)
@@ -345,17 +370,93 @@ class S3Session(OnlineSession):
         """Chaining: every started point from the previous frame to this one (encoding cur,
         grey image gray); positions and visibility (by `_hysteresis`) updated in place ->
         (idx (n,) the points, old (n, 2) their previous positions, was_visible (n,),
-        visible (n,))."""
+        visible (n,)). Visible points go first, hidden ones after them (`_chain_visible`,
+        `_chain_hidden`)."""
         with self.timer("transformer"):
-            g_prev, g_cur = self.tk.model.pair(self.prev, cur)
+            pair = self.tk.model.pair(self.prev, cur)
         idx = np.flatnonzero(self.started)
         old = self.xy[idx].copy()
-        new, ok, prob = self._match(g_prev, g_cur, self.prev_gray, gray, old, idx)
         was_visible = self.visible[idx]
-        visible = self._hysteresis(ok, prob, was_visible)
+        new, visible = old.copy(), np.zeros(len(idx), bool)
+        v, h = np.flatnonzero(was_visible), np.flatnonzero(~was_visible)
+        if len(v):
+            new[v], visible[v] = self._chain_visible(pair, gray, idx[v], old[v])
+        if len(h):
+            new[h], visible[h] = self._chain_hidden(pair, gray, idx[h], old[h], old[v], new[v], visible[v])
         self.xy[idx], self.visible[idx] = new, visible
-        self._move_references(idx, visible)
         return idx, old, was_visible, visible
+
+    def _chain_visible(self, pair: tuple[torch.Tensor, torch.Tensor], gray: np.ndarray, idx: np.ndarray,
+                       old: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Visible points idx at old (n, 2) -> (positions (n, 2), visible (n,)). With `support`,
+        the fine stage searches around where the points' neighbours' coarse matches carry them
+        (a weighted median: an instrument dragging some coarse matches does not drag the rest),
+        and a point whose match leaves its neighbours' motion by more than `slip_threshold`
+        samples has slipped onto a look-alike: it is put where they carry it instead, and its
+        chained reference stays where it was."""
+        guess = None
+        if self.opt.support:
+            with self.timer("matching"):
+                coarse = old + self._flow(*pair, old)
+            guess = self._carried(old, coarse, np.ones(len(idx), bool), old)
+        new, ok, prob = self._match(*pair, self.prev_gray, gray, old, idx, guess=guess)
+        visible = self._hysteresis(ok, prob, np.ones(len(idx), bool))
+        keep = visible
+        if self.opt.support and self.opt.slip_threshold > 0:
+            pred = self._carried(old, new, visible, old, exclude_self=True)
+            slip = visible & (np.linalg.norm(new - pred, axis=1) > self.opt.slip_threshold * self._sample_px())
+            new[slip], keep = pred[slip], visible & ~slip
+        self._move_references(idx, keep)
+        return new, visible
+
+    def _chain_hidden(self, pair: tuple[torch.Tensor, torch.Tensor], gray: np.ndarray, idx: np.ndarray,
+                      old: np.ndarray, v_old: np.ndarray, v_new: np.ndarray, v_visible: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Hidden points idx at old (n, 2), given the visible points' move v_old -> v_new (k, 2)
+        on this frame (v_visible (k,): still visible) -> (positions (n, 2), visible (n,)). With
+        support, each point is searched for where its visible neighbours carry it and stays
+        there unless found (re-finding on every frame, no anchor needed); without support
+        nearby it is chained by its coarse match (and re-found from its anchor, if any)."""
+        guess = self._carried(v_old, v_new, v_visible, old) if self.opt.support else None
+        new, ok, prob = self._match(*pair, self.prev_gray, gray, old, idx, guess=guess)
+        visible = self._hysteresis(ok, prob, np.zeros(len(idx), bool))
+        self._move_references(idx, visible)
+        if guess is not None:
+            carried = np.isfinite(guess[:, 0]) & ~visible
+            new[carried] = guess[carried]
+        return new, visible
+
+    def _sample_px(self) -> float:
+        """Video pixels between the fine stage's samples (a coarse node's without it)."""
+        return self.tk.fine.step(self.width) if self.tk.fine is not None else self.tk.model.config.stride / self._work_scale()
+
+    def _support_weights(self, at: np.ndarray, src: np.ndarray) -> np.ndarray:
+        """(m, k) weights exp(-d^2 / 2 sigma^2) of points src (k, 2) px for points at (m, 2) px,
+        d their distance, sigma = `support_sigma` x the frame width."""
+        sigma = self.opt.support_sigma * self.width
+        return np.exp(-((at[:, None] - src[None]) ** 2).sum(-1) / (2 * sigma * sigma))
+
+    def _carried(self, old: np.ndarray, new: np.ndarray, moved_ok: np.ndarray, at: np.ndarray,
+                 exclude_self: bool = False) -> np.ndarray:
+        """Where points at `at` (m, 2) px are carried by the move old -> new (k, 2) px of the
+        points with moved_ok (k,): at + the weighted median (per axis; `_support_weights`) of
+        their displacements -> (m, 2) px; NaN rows where the weights sum to less than
+        SUPPORT_WEIGHT (no neighbours nearby). `exclude_self`: at is old, and each point is
+        carried by the others only."""
+        out = np.full_like(at, np.nan)
+        if not moved_ok.any():
+            return out
+        src, disp = old[moved_ok], new[moved_ok] - old[moved_ok]
+        w = self._support_weights(at, src)
+        if exclude_self:
+            w[np.flatnonzero(moved_ok), np.arange(len(src))] = 0.0
+        for c in range(2):
+            order = np.argsort(disp[:, c])
+            cw = np.cumsum(w[:, order], axis=1)
+            med = np.minimum((cw < cw[:, -1:] / 2).sum(1), len(order) - 1)
+            out[:, c] = at[:, c] + disp[order, c][med]
+        out[w.sum(1) < SUPPORT_WEIGHT] = np.nan
+        return out
 
     def _hysteresis(self, ok: np.ndarray, prob: np.ndarray, was_visible: np.ndarray) -> np.ndarray:
         """(n,) visible: consistent and a classifier probability of at least
@@ -373,8 +474,12 @@ class S3Session(OnlineSession):
     def _anchor_lost(self, idx: np.ndarray, old: np.ndarray, was_visible: np.ndarray, visible: np.ndarray) -> None:
         """Points idx lost on this frame get the previous frame as their anchor (kept with its
         encoding and grey image) and their position there, old; points visible again on their
-        chained track drop theirs."""
+        chained track drop theirs. With `support`, a lost point with visible neighbours gets
+        none: `_chain_hidden` searches for it on every frame where they carry it."""
         lost = was_visible & ~visible
+        if self.opt.support and lost.any() and visible.any():
+            w = self._support_weights(self.xy[idx[lost]], self.xy[idx[visible]])
+            lost[np.flatnonzero(lost)[w.sum(1) >= SUPPORT_WEIGHT]] = False
         if lost.any():
             self.anchors[self.t - 1] = (self.prev, self.prev_gray)
             self.anchor_t[idx[lost]], self.anchor_xy[idx[lost]] = self.t - 1, old[lost]
