@@ -8,7 +8,8 @@ Generates the evaluation set if it is not there yet (`s3tracker make-data data/e
 used for training), runs `s3tracker evaluate` for each tracker, prints a Markdown table
 (STIR delta_avg and EPE, TAP-Vid delta_avg, AJ and OA, ms/frame median and P95), and
 draws STIR accuracy against threshold to docs/stir_accuracy.png. `--ablation` runs the
-rows of `ABLATION` instead (s3 with one part switched: references, fine stage, refinement)
+rows of `ABLATION` instead (s3 with one part switched: neighbour support, references, fine
+stage, refinement)
 and prints STIR delta_avg, AJ, OA and ms/frame for each.
 """
 
@@ -26,7 +27,9 @@ from s3tracker.eval.metrics import STIR_THRESHOLDS
 
 
 ABLATION: list[tuple[str, str, dict]] = [
-    ("s3 (default: both references, fine on, refinement off)", "s3", {}),
+    ("s3 (default: both references, neighbour support, fine on, refinement off)", "s3", {}),
+    ("no neighbour support", "s3", {"support": False}),
+    ("support without the slip check", "s3", {"slip_threshold": 0.0}),
     ("chained only", "s3", {"references": "chain"}),
     ("direct only", "s3", {"references": "direct"}),
     ("fine stage off", "s3", {"fine": False}),

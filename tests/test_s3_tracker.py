@@ -132,8 +132,8 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
     assert err_chained > 2 * err_rollback
 
 
-@pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}])
-def test_bad_rollback_options_are_refused(options):
+@pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}, {"support_sigma": 0}, {"slip_threshold": -1}])
+def test_bad_rollback_and_support_options_are_refused(options):
     with pytest.raises(InputError):
         make_tracker("s3", **options)
 

@@ -138,6 +138,8 @@ class S3Options:
     def __post_init__(self):
         if self.refind_every < 1 or self.max_anchors < 0:
             raise InputError("refind_every must be at least 1 and max_anchors at least 0")
+        if not self.support_sigma > 0 or not self.slip_threshold >= 0:
+            raise InputError("support_sigma must be positive and slip_threshold at least 0")
         if self.references not in REFERENCES:
             raise InputError(f"references must be one of {', '.join(REFERENCES)}, got {self.references!r}")
         if not isinstance(self.lk, LKSettings):
