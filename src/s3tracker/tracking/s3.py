@@ -292,10 +292,11 @@ class S3Session(OnlineSession):
         a fine stage, the reverse coarse track returns within `cycle_threshold` working-
         resolution pixels of `start`. Probability: the classifier's that the point is visible
         at its new position (1 without a classifier or with visibility off)."""
-        with self.timer("matching"):
-            coarse = start + self._flow(g0, g1, start)
-        if guess is not None:
-            coarse = np.where(np.isfinite(guess), guess, coarse).astype(np.float32)
+        coarse = guess
+        if coarse is None or not np.isfinite(coarse).all():
+            with self.timer("matching"):
+                flow = start + self._flow(g0, g1, start)
+            coarse = flow if coarse is None else np.where(np.isfinite(coarse), coarse, flow).astype(np.float32)
         fb = None
         if self.tk.fine is not None and len(idx):
             coarse, fb = self._fine(idx, coarse, chained)
