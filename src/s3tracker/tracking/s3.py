@@ -287,10 +287,10 @@ class S3Session(OnlineSession):
         """Track points idx from `start` (n, 2) in frame 0 of a pair (the previous frame when
         `chained`, else an anchor) to frame 1 -> (positions (n, 2), consistent (n,) bool,
         probability (n,) float). `guess` (n, 2) px, NaN rows allowed: where the fine stage
-        searches instead of the coarse match. Consistent: inside the frame and (with visibility on) the
-        fine stage's forward-backward error is at most `fine_threshold` samples, or, without
-        a fine stage, the reverse coarse track returns within `cycle_threshold` working-
-        resolution pixels of `start`. Probability: the classifier's that the point is visible
+        searches instead of the coarse match. Consistent: inside the frame and (with
+        visibility on) the fine stage's forward-backward error is at most `fine_threshold`
+        samples, or, without a fine stage, the reverse coarse track returns within
+        `cycle_threshold` working-resolution pixels of `start`. Probability: the classifier's that the point is visible
         at its new position (1 without a classifier or with visibility off)."""
         coarse = guess
         if coarse is None or not np.isfinite(coarse).all():
@@ -431,7 +431,9 @@ class S3Session(OnlineSession):
 
     def _sample_px(self) -> float:
         """Video pixels between the fine stage's samples (a coarse node's without it)."""
-        return self.tk.fine.step(self.width) if self.tk.fine is not None else self.tk.model.config.stride / self._work_scale()
+        if self.tk.fine is not None:
+            return self.tk.fine.step(self.width)
+        return self.tk.model.config.stride / self._work_scale()
 
     def _support_weights(self, at: np.ndarray, src: np.ndarray) -> np.ndarray:
         """(m, k) weights exp(-d^2 / 2 sigma^2) of points src (k, 2) px for points at (m, 2) px,
