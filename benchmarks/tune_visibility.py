@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/tune_visibility.py                 # 6 clips, seeds 900-905, 1280x1024
     .venv/bin/python benchmarks/tune_visibility.py --sweep fine    # the fine stage's settings
+    .venv/bin/python benchmarks/tune_visibility.py --sweep support # neighbour support's settings
     .venv/bin/python benchmarks/tune_visibility.py --clips 2 --size 320x256 --frames 12
 
 Clips are rendered in memory with `render_clip` from the validation seeds (900..), never
@@ -11,6 +12,7 @@ Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a Markdown t
 rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alone, no
 rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
 fine`: the fine stage's forward-backward threshold, its references, and refinement on/off.
+`--sweep support`: neighbour support off, the slip check off or at 2 samples, and sigma.
 """
 
 from __future__ import annotations
@@ -55,6 +57,18 @@ FINE_SETTINGS: list[tuple[str, str, dict]] = [
     ("no re-centred read", "s3", {"recentre": False}),
 ]
 
+SUPPORT_SETTINGS: list[tuple[str, str, dict]] = [
+    ("s3 (defaults)", "s3", {}),
+    ("no neighbour support", "s3", {"support": False}),
+    ("no slip check", "s3", {"slip_threshold": 0.0}),
+    ("slip 2 samples", "s3", {"slip_threshold": 2.0}),
+    ("sigma 0.1", "s3", {"support_sigma": 0.1}),
+    ("sigma 0.3", "s3", {"support_sigma": 0.3}),
+    ("sigma 0.5", "s3", {"support_sigma": 0.5}),
+]
+
+SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS}
+
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -62,14 +76,14 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=48, help="frames per clip (48)")
     p.add_argument("--points", type=int, default=64, help="query points per clip (64)")
     p.add_argument("--size", type=parse_size, default=(1280, 1024), metavar="WxH", help="frame size (1280x1024)")
-    p.add_argument("--sweep", choices=["visibility", "fine"], default="visibility")
+    p.add_argument("--sweep", choices=list(SWEEPS), default="visibility")
     args = p.parse_args()
     w, h = args.size
     clips = [render_clip(900 + i, args.frames, w, h, points=args.points) for i in range(args.clips)]
     print(f"{args.clips} validation clips (seeds 900-{899 + args.clips}), {args.frames} frames at {w}x{h}, "
           f"{args.points} points each; torch {torch.__version__}, {torch.get_num_threads()} threads\n")
     print("| setting | OA | AJ | TAP-Vid δavg | STIR δavg | s |\n|---|---|---|---|---|---|")
-    for label, name, options in (SETTINGS if args.sweep == "visibility" else FINE_SETTINGS):
+    for label, name, options in SWEEPS[args.sweep]:
         options = dict(options)
         use_classifier = options.pop("classifier", True)
         tracker = make_tracker(name, **options)
