@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from s3tracker.data.seeds import EVALUATION_START
 from s3tracker.data.synthetic import make_dataset
 from s3tracker.eval.evaluate import evaluate
 from s3tracker.eval.metrics import STIR_THRESHOLDS
@@ -97,7 +98,7 @@ def main() -> None:
     data = Path(args.data)
     if not data.is_dir():
         w, h = (int(v) for v in args.size.split("x"))
-        make_dataset(data, clips=args.clips, frames=args.frames, width=w, height=h, seed=1000)
+        make_dataset(data, clips=args.clips, frames=args.frames, width=w, height=h, seed=EVALUATION_START)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.ablation:

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from s3tracker.cli import parse_size
+from s3tracker.data.seeds import EVALUATION_START
 from s3tracker.data.stir import find_stir_clips
 from s3tracker.data.synthetic import make_dataset
 from s3tracker.data.video import open_video
@@ -151,14 +152,14 @@ def main() -> int:
     p.add_argument("--clips", type=int, default=8)
     p.add_argument("--frames", type=int, default=48)
     p.add_argument("--size", type=parse_size, default=(1280, 1024))
-    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=EVALUATION_START)
     p.add_argument("--points", type=int, default=48)
     p.add_argument("--tracker", default="s3", help="the 2-D tracker whose tracks both stages share")
     p.add_argument("--json", help="also write the figures here")
     p.add_argument("--figures", default="docs", help="folder for stereo_overlay.png and stereo_depth.png ('' = none)")
     args = p.parse_args()
-    if args.seed < 1000:
-        p.error("evaluation seeds are >= 1000")
+    if args.seed < EVALUATION_START:
+        p.error(f"evaluation seeds are >= {EVALUATION_START}")
     root = dataset(args)
     clips = find_stir_clips(root)[:args.clips]
     tracker = make_tracker(args.tracker)

@@ -23,6 +23,7 @@ import time
 import torch
 
 from s3tracker.cli import parse_size
+from s3tracker.data.seeds import VALIDATION
 from s3tracker.data.synthetic import render_clip
 from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
 from s3tracker.tracking import make_tracker
@@ -72,15 +73,18 @@ SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETT
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--clips", type=int, default=6, help="validation clips, seeds 900.. (6)")
+    p.add_argument("--clips", type=int, default=6, help=f"validation clips, seeds {VALIDATION.start}.. (6)")
     p.add_argument("--frames", type=int, default=48, help="frames per clip (48)")
     p.add_argument("--points", type=int, default=64, help="query points per clip (64)")
     p.add_argument("--size", type=parse_size, default=(1280, 1024), metavar="WxH", help="frame size (1280x1024)")
     p.add_argument("--sweep", choices=list(SWEEPS), default="visibility")
     args = p.parse_args()
     w, h = args.size
-    clips = [render_clip(900 + i, args.frames, w, h, points=args.points) for i in range(args.clips)]
-    print(f"{args.clips} validation clips (seeds 900-{899 + args.clips}), {args.frames} frames at {w}x{h}, "
+    if not 1 <= args.clips <= len(VALIDATION):
+        p.error(f"--clips must be 1-{len(VALIDATION)} (the validation seeds {VALIDATION.start}-{VALIDATION.stop - 1})")
+    seeds = VALIDATION[:args.clips]
+    clips = [render_clip(seed, args.frames, w, h, points=args.points) for seed in seeds]
+    print(f"{args.clips} validation clips (seeds {seeds[0]}-{seeds[-1]}), {args.frames} frames at {w}x{h}, "
           f"{args.points} points each; torch {torch.__version__}, {torch.get_num_threads()} threads\n")
     print("| setting | OA | AJ | TAP-Vid δavg | STIR δavg | s |\n|---|---|---|---|---|---|")
     for label, name, options in SWEEPS[args.sweep]:
