@@ -222,7 +222,7 @@ def test_udp_stream_tracks_like_the_file_then_stalls(clip, tmp_path, capsys):
 
 
 def test_open_source_feeds_an_online_session(clip):
-    """The README's live loop, on a TCP stream."""
+    """The live loop of docs/usage.md, on a TCP stream."""
     server = TcpServer(clip["chunks"])
     session = make_tracker("lk").online(clip["queries"])
     rows, stamps = [], []
