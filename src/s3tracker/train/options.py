@@ -1,8 +1,15 @@
-"""Options of the visibility trainer, importable without torch (the CLI reads their defaults)."""
+"""The trainers' options, importable without torch (the CLI reads their defaults).
+
+`RunOptions` holds what every run takes and checks it by one set of rules;
+`VisibilityOptions` (here) and `train.trainer.TrainOptions` (coarse and fine stages) add
+their own. All fields are keywords.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import asdict, dataclass
+from typing import ClassVar
 
 from s3tracker.data.seeds import EVALUATION_START, VALIDATION
 from s3tracker.errors import InputError
@@ -13,48 +20,81 @@ VAL_SEED = VALIDATION.start + 50
 MAX_VAL_CLIPS = EVALUATION_START - VAL_SEED
 
 
-@dataclass
-class VisibilityOptions:
-    """size: (H, W) working size frames are resized to (patches at scale 1 of it)."""
+@dataclass(kw_only=True)
+class RunOptions:
+    """data: videos, frame folders, STIR or SurgT folders; out: the run folder
+    (`train.run.RunFolder`). `val_seeds`: the synthetic clips validation may draw from."""
+
+    val_seeds: ClassVar[range] = VALIDATION
 
     data: list[str]
     out: str
+    steps: int = 2000
+    batch_size: int = 8
+    lr: float = 4e-4
+    weight_decay: float = 1e-4               # on parameters of 2 or more dimensions only
+    warmup: int = 100
+    grad_clip: float = 1.0
+    seed: int = 0
+    checkpoint_every: int = 100
+    log_every: int = 10
+    val_every: int = 250                     # 0: never
+    val_clips: int = 2
+    crop_bottom: int = 0                     # rows dropped at the bottom (a status bar)
+    resume: bool = False
+    progress: bool = True
+
+    def check(self) -> None:
+        """`InputError` for options that cannot make a run, before anything is written (the
+        CLI's option types refuse the same values first)."""
+        for name in ("steps", "batch_size", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise InputError(f"--{name.replace('_', '-')} must be at least 1")
+        for name in ("val_every", "val_clips", "crop_bottom", "seed", "warmup"):
+            if getattr(self, name) < 0:
+                raise InputError(f"--{name.replace('_', '-')} must be non-negative")
+        if self.val_clips > len(self.val_seeds):
+            raise InputError(f"--val-clips must be at most {len(self.val_seeds)} (the validation seeds "
+                             f"{self.val_seeds.start}-{self.val_seeds.stop - 1})")
+        for name in ("lr", "grad_clip"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise InputError(f"--{name.replace('_', '-')} must be a positive finite number")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise InputError("--weight-decay must be a non-negative finite number")
+
+    def logged(self) -> dict:
+        """The options as a checkpoint's and the log's metadata record them."""
+        return {k: v for k, v in asdict(self).items() if k != "progress"}
+
+
+@dataclass(kw_only=True)
+class VisibilityOptions(RunOptions):
+    """size: (H, W) working size frames are resized to (patches at scale 1 of it)."""
+
+    val_seeds: ClassVar[range] = range(VAL_SEED, EVALUATION_START)
+
     steps: int = 3000
     batch_size: int = 64
     lr: float = 2e-3
-    weight_decay: float = 1e-4
-    warmup: int = 100
     grad_clip: float = 5.0
     patch_size: int = 32
     size: tuple[int, int] = (256, 320)
-    crop_bottom: int = 0
-    seed: int = 0
     checkpoint_every: int = 200
     log_every: int = 20
     val_every: int = 500
     val_clips: int = 10
     val_frames: int = 24
     threads: int | None = None
-    resume: bool = False
-    progress: bool = True
 
     def check(self) -> None:
-        """`InputError` for options that cannot make a run."""
-        if self.steps < 1:
-            raise InputError("--steps must be at least 1")
+        super().check()
         if self.batch_size < 2:
             raise InputError("--batch-size must be at least 2 (batch norm)")
         if self.patch_size < 8 or self.patch_size % 8:
             raise InputError("--patch-size must be a positive multiple of 8")
         if len(self.size) != 2 or min(self.size) < 2 * self.patch_size:
             raise InputError(f"--size must be at least twice the patch size ({2 * self.patch_size} px) each way")
-        if not 0 <= self.val_clips <= MAX_VAL_CLIPS:
-            raise InputError(f"--val-clips must be between 0 and {MAX_VAL_CLIPS} (seeds {VAL_SEED}..{EVALUATION_START - 1})")
         if self.val_frames < 2:
             raise InputError("--val-frames must be at least 2")
-        if self.lr <= 0 or self.checkpoint_every < 1 or self.log_every < 1 or self.val_every < 0:
-            raise InputError("--lr and --checkpoint-every must be positive, --val-every non-negative")
-        if self.crop_bottom < 0:
-            raise InputError("--crop-bottom must be non-negative")
         if self.threads is not None and self.threads < 1:
             raise InputError("--threads must be at least 1")

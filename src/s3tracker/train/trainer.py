@@ -11,9 +11,8 @@ uninterrupted one step for step, and DDP ranks draw different batches.
 
 from __future__ import annotations
 
-import math
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,64 +20,37 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from s3tracker.data.seeds import VALIDATION
 from s3tracker.errors import InputError
 from s3tracker.model.config import get_config
 from s3tracker.model.network import S3Net
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.objective import CycleObjective
+from s3tracker.train.options import RunOptions
 from s3tracker.train.run import MAX_BAD_STEPS, Loop, RunFolder, RunLog, fit, make_optimizer, warmup_cosine
 from s3tracker.train.views import apply_view, photometric, random_views, warp_labels
 
 __all__ = ["MAX_BAD_STEPS", "Stage", "TrainOptions", "build_stage", "lr_at", "make_batch", "train", "warmup_cosine"]
 
 
-@dataclass
-class TrainOptions:
-    data: list[str]
-    out: str
+@dataclass(kw_only=True)
+class TrainOptions(RunOptions):
+    """The coarse and the fine stage's options (`RunOptions` and these)."""
+
     config: str = "small"
     stage: str = "coarse"                    # "coarse": the global matcher S3Net; "fine": FineNet
-    steps: int = 2000
-    batch_size: int = 8
     size: tuple[int, int] | None = None      # (H, W); coarse: the config's image_size; fine: the frames' size
     view: int = 64                           # fine: side of the square views, samples
     gap: int = 2
-    lr: float = 4e-4
-    weight_decay: float = 1e-4
-    warmup: int = 100
-    grad_clip: float = 1.0
     smooth_weight: float = 0.5
     smooth_start: int = 500                  # steps before the smoothness term ramps in
     smooth_ramp: int = 500
-    seed: int = 0
-    checkpoint_every: int = 100
-    log_every: int = 10
-    val_every: int = 250
-    val_clips: int = 2
-    crop_bottom: int = 0
-    resume: bool = False
     device: str = "auto"
-    progress: bool = True
     extra: dict = field(default_factory=dict)
 
     def check(self) -> None:
-        """`InputError` for options that cannot make a run (the CLI's option types refuse the
-        same values first)."""
-        for name in ("steps", "batch_size", "gap", "checkpoint_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise InputError(f"--{name.replace('_', '-')} must be at least 1")
-        for name in ("val_every", "val_clips", "crop_bottom", "seed", "warmup"):
-            if getattr(self, name) < 0:
-                raise InputError(f"--{name.replace('_', '-')} must be non-negative")
-        if self.val_clips > len(VALIDATION):
-            raise InputError(f"--val-clips must be at most {len(VALIDATION)} (the validation seeds "
-                             f"{VALIDATION.start}-{VALIDATION.stop - 1})")
-        for name in ("lr", "grad_clip"):
-            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
-                raise InputError(f"--{name.replace('_', '-')} must be a positive finite number")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise InputError("--weight-decay must be a non-negative finite number")
+        super().check()
+        if self.gap < 1:
+            raise InputError("--gap must be at least 1")
 
 
 def lr_at(step: int, opts: TrainOptions) -> float:
@@ -218,7 +190,7 @@ def train(opts: TrainOptions) -> Path:
               f"{world} process(es) on {device}, steps {start}..{opts.steps}")
 
     amp = device.type == "cuda"
-    options = {k: v for k, v in asdict(opts).items() if k != "progress"}
+    options = opts.logged()
 
     def forward(step: int, logging: bool):
         batch = [x.to(device, non_blocking=True) for x in stage.batch(bank, step, rank)]

@@ -15,7 +15,6 @@ only, so a resumed run repeats an uninterrupted one.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
 from pathlib import Path
 
 import cv2
@@ -146,7 +145,7 @@ def _train(opts: VisibilityOptions) -> Path:
     print(f"training the visibility classifier on {bank.num_frames} frames from {len(bank.clips)} videos, "
           f"steps {start}..{opts.steps}, {torch.get_num_threads()} thread(s)")
     mix = OcclusionMix()
-    options = {k: v for k, v in asdict(opts).items() if k != "progress"}
+    options = opts.logged()
     sums = {"loss": 0.0, "correct": 0.0, "n": 0}
 
     def forward(step: int, logging: bool):
