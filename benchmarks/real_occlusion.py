@@ -74,10 +74,8 @@ points green, GT-hidden red, the occluders' outline yellow.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
-import platform
 import sys
 import zlib
 from dataclasses import asdict, dataclass, field
@@ -89,22 +87,11 @@ import numpy as np
 
 from s3tracker.errors import InputError
 from s3tracker.eval.metrics import TAPVID_SIZE, TAPVID_THRESHOLDS, evaluation_mask, latency_summary, tapvid_metrics
-from s3tracker.tracking import TRACKERS, LazyFactory, inside, tracker_names
+from s3tracker.tracking import inside, tracker_names
+
+import roundtrip as rt     # the sibling script (its folder is on sys.path, as for any script)
 
 
-def _load_roundtrip():
-    """benchmarks/roundtrip.py as a module (it is a script, not part of the package)."""
-    if "roundtrip" in sys.modules:
-        return sys.modules["roundtrip"]
-    path = Path(__file__).resolve().parent / "roundtrip.py"
-    spec = importlib.util.spec_from_file_location("roundtrip", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["roundtrip"] = module              # dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module
-
-
-rt = _load_roundtrip()
 
 REFERENCE_WIDTH = rt.REFERENCE_WIDTH
 LATENCY_WARMUP = rt.LATENCY_WARMUP
@@ -286,7 +273,7 @@ def choose_instruments(rng: np.random.Generator, width: int, height: int, tracks
 
 # ---- the sequence ----------------------------------------------------------------------
 @dataclass
-class OcclusionSequence:
+class OcclusionSequence(rt.FrameSize):
     """frames (T, H, W, 3) uint8; queries (N, 3) (t=0, x, y); gt_tracks (T, N, 2) float64 px;
     gt_visible (T, N) bool; coverage (T, N) total occluder coverage at the rounded GT;
     source_index (T,) clip frames shown; gains (T,) flicker gains."""
@@ -303,14 +290,6 @@ class OcclusionSequence:
     gains: np.ndarray
     static: bool
     info: dict = field(default_factory=dict)
-
-    @property
-    def width(self) -> int:
-        return self.frames.shape[2]
-
-    @property
-    def height(self) -> int:
-        return self.frames.shape[1]
 
 
 def render_frame(source: np.ndarray, warp, a: float, instruments: Sequence[Instrument], s: int,
@@ -538,13 +517,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    trackers = args.trackers or tracker_names()
     try:
-        unknown = [t for t in trackers if t not in TRACKERS]
-        if unknown:
-            raise InputError(f"unknown tracker(s) {unknown} (choose from: {', '.join(tracker_names())})")
-        lazy = any(isinstance(TRACKERS[t], LazyFactory) for t in trackers)      # the torch trackers
-        machine = rt.set_threads(args.threads, torch_too=lazy or "torch" in sys.modules)
+        trackers, machine = rt.prepare(args.trackers, args.threads, args.device)
         seq = load_sequence(Path(args.data), args.clip, args.frames, args.static, args.frame, seed=args.seed,
                             points=args.points, instruments=args.instruments, flicker=args.flicker,
                             noise=args.noise, shadow=args.shadow)
@@ -552,7 +526,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"real_occlusion: error: {exc}", file=sys.stderr)
         return 2
-    machine.update(cpu=platform.processor() or platform.machine(), device=args.device)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = {"config": vars(args), "trackers": trackers, "machine": machine, "sequence": seq.info,

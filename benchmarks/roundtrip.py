@@ -252,8 +252,22 @@ def select_queries(frame0: np.ndarray, warp: Warp, a: np.ndarray, points: int) -
 
 
 # ---- a clip ----------------------------------------------------------------------------
+class FrameSize:
+    """`width` and `height` of `self.frames` (S, H, W, 3), for the benchmarks' clip records."""
+
+    frames: np.ndarray
+
+    @property
+    def width(self) -> int:
+        return self.frames.shape[2]
+
+    @property
+    def height(self) -> int:
+        return self.frames.shape[1]
+
+
 @dataclass
-class Clip:
+class Clip(FrameSize):
     """One round-trip sequence: frames (S, H, W, 3) uint8, queries (N, 3) (t=0, x, y),
     gt_end (N, 2) px at the last frame, the clip frame index of each step (S,)."""
 
@@ -264,14 +278,6 @@ class Clip:
     source_index: np.ndarray
     warp: Warp
     info: dict = field(default_factory=dict)
-
-    @property
-    def width(self) -> int:
-        return self.frames.shape[2]
-
-    @property
-    def height(self) -> int:
-        return self.frames.shape[1]
 
 
 def build_clip(name: str, forward_frames: np.ndarray, forward: np.ndarray | None = None,
@@ -444,6 +450,20 @@ def set_threads(threads: int, torch_too: bool = True) -> dict:
     return info
 
 
+def prepare(names: Sequence[str] | None, threads: int, device: str) -> tuple[list[str], dict]:
+    """The trackers to run (all registered when `names` is empty), checked, with the CPU
+    threads set: (names, the machine's description for the report). `InputError` for an
+    unknown name."""
+    trackers = list(names or tracker_names())
+    unknown = [t for t in trackers if t not in TRACKERS]
+    if unknown:
+        raise InputError(f"unknown tracker(s) {unknown} (choose from: {', '.join(tracker_names())})")
+    lazy = any(isinstance(TRACKERS[t], LazyFactory) for t in trackers)    # the torch trackers
+    machine = set_threads(threads, torch_too=lazy or "torch" in sys.modules)
+    machine.update(cpu=platform.processor() or platform.machine(), device=device)
+    return trackers, machine
+
+
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -461,22 +481,16 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    trackers = args.trackers or tracker_names()
     try:
-        unknown = [t for t in trackers if t not in TRACKERS]
-        if unknown:
-            raise InputError(f"unknown tracker(s) {unknown} (choose from: {', '.join(tracker_names())})")
         missing = [str(Path(args.data) / CLIPS[c][0]) for c in args.clips if not (Path(args.data) / CLIPS[c][0]).is_file()]
         if missing:
             raise InputError(f"clip(s) not found: {', '.join(missing)}")
-        lazy = any(isinstance(TRACKERS[t], LazyFactory) for t in trackers)    # the torch trackers
-        machine = set_threads(args.threads, torch_too=lazy or "torch" in sys.modules)
+        trackers, machine = prepare(args.trackers, args.threads, args.device)
         clips = load_clips(Path(args.data), args.clips, args.max_frames, args.seed, args.points)
         results = evaluate_clips(clips, trackers, device=args.device)
     except InputError as exc:
         print(f"roundtrip: error: {exc}", file=sys.stderr)
         return 2
-    machine.update(cpu=platform.processor() or platform.machine(), device=args.device)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = {"config": {k: v for k, v in vars(args).items()}, "trackers": trackers, "machine": machine,

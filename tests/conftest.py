@@ -1,6 +1,9 @@
 """Shared fixtures: small videos made on the fly, and the real clips beside the project."""
 
+import importlib
+import sys
 from pathlib import Path
+from types import ModuleType
 
 import cv2
 import numpy as np
@@ -9,6 +12,15 @@ import pytest
 from s3tracker.data.video import VideoWriter
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """benchmarks/<name>.py as a module (they are scripts, not part of the package). The
+    folder goes on sys.path, as it is when a script runs, so one script can import another."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    return importlib.import_module(name)
 
 
 def texture(height: int, width: int, seed: int = 0) -> np.ndarray:

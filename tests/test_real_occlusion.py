@@ -3,29 +3,16 @@ the benchmark runs end to end with the classical trackers (small sizes, in memor
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from conftest import texture
+from conftest import load_benchmark, texture
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "real_occlusion.py"
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("real_occlusion", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["real_occlusion"] = module          # dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module
-
-
-ro = _load()
+ro = load_benchmark("real_occlusion")
 CLEAN = dict(flicker=0.0, noise=0.0, shadow=False)      # no nuisance: pixels can be compared exactly
 OFFSETS = np.stack(np.meshgrid(np.arange(-3, 4), np.arange(-3, 4)), -1).reshape(-1, 2).astype(np.float64)
 

@@ -3,29 +3,16 @@ a real tracker above zero motion (tiny synthetic input, in memory)."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from conftest import texture
+from conftest import load_benchmark, texture
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "roundtrip.py"
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("roundtrip", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["roundtrip"] = module          # dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module
-
-
-rt = _load()
+rt = load_benchmark("roundtrip")
 
 
 def _video(frames: int = 24, width: int = 160, height: int = 128) -> np.ndarray:
