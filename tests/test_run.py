@@ -18,7 +18,9 @@ from s3tracker.model.network import S3Net
 from s3tracker.model.visibility import VisibilityConfig
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.run import MAX_BAD_STEPS, decay_groups, make_optimizer, optimizer_tensors, restore_optimizer
+from s3tracker.train.options import VisibilityOptions
 from s3tracker.train.trainer import MAX_BAD_STEPS as TRAINER_MAX_BAD_STEPS
+from s3tracker.train.trainer import TrainOptions
 
 P = 16
 
@@ -129,3 +131,21 @@ def test_visibility_trainer_stops_after_max_bad_steps(bank, tmp_path, monkeypatc
     assert len(snaps) == MAX_BAD_STEPS
     assert _equal(snaps[0], nets[-1].state_dict())                   # the weights never moved
     assert not (tmp_path / "run" / "checkpoint.safetensors").exists()
+
+
+@pytest.mark.parametrize("options", [TrainOptions, VisibilityOptions], ids=["train", "train-visibility"])
+@pytest.mark.parametrize("name, value, message", [
+    ("steps", 0, "--steps must be at least 1"),
+    ("checkpoint_every", 0, "--checkpoint-every must be at least 1"),
+    ("val_every", -1, "--val-every must be non-negative"),
+    ("seed", -1, "--seed must be non-negative"),
+    ("lr", float("nan"), "--lr must be a positive finite"),
+    ("lr", -1.0, "--lr must be a positive finite"),
+    ("grad_clip", float("inf"), "--grad-clip must be a positive finite"),
+    ("weight_decay", -1.0, "--weight-decay must be a non-negative finite"),
+    ("val_clips", 101, "--val-clips must be at most")])
+def test_both_trainers_refuse_the_same_options(options, name, value, message):
+    """One set of rules (RunOptions.check) for what both trainers take."""
+    options(data=[], out="run").check()
+    with pytest.raises(InputError, match=message):
+        options(data=[], out="run", **{name: value}).check()
