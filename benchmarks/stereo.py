@@ -16,6 +16,12 @@ disparity stage and prints, per stage:
 2. the disparity stage alone, given the ground-truth left positions of points visible in
    both views: median |disparity error| px, share within 0.5 px, share over 2 px, valid share.
 
+`--surgt DIR` also writes every clip as a SurgT case under DIR (`write_case_from_stereo_clip`:
+side-by-side video, calibration.yaml, a box per point and view from the exact truth) and
+scores each stage there by SurgT's ground truth (`s3tracker evaluate DIR --3d`: 2-D error
+and 3-D error over every frame a keypoint is visible in both views; a frame without a 3-D
+position is a miss).
+
 `--figures DIR` (default docs/) draws the first clip: stereo_overlay.png (its last frame,
 left | right, each dense ground-truth point where s3 put it in both views, coloured by its
 depth, joined by its epipolar match) and stereo_depth.png (depth against time of a few
@@ -35,8 +41,10 @@ import numpy as np
 from s3tracker.cli import parse_size
 from s3tracker.data.seeds import EVALUATION_START
 from s3tracker.data.stir import find_stir_clips
+from s3tracker.data.surgt import write_case_from_stereo_clip
 from s3tracker.data.synthetic import make_dataset
 from s3tracker.data.video import open_video
+from s3tracker.eval.evaluate import evaluate
 from s3tracker.eval.metrics import stir_clip_distances, stir_summary
 from s3tracker.eval.stir3d import Stereo3D
 from s3tracker.tracking import make_tracker
@@ -156,6 +164,7 @@ def main() -> int:
     p.add_argument("--points", type=int, default=48)
     p.add_argument("--tracker", default="s3", help="the 2-D tracker whose tracks both stages share")
     p.add_argument("--json", help="also write the figures here")
+    p.add_argument("--surgt", metavar="DIR", help="also score the clips as SurgT cases written under DIR")
     p.add_argument("--figures", default="docs", help="folder for stereo_overlay.png and stereo_depth.png ('' = none)")
     args = p.parse_args()
     if args.seed < EVALUATION_START:
@@ -212,9 +221,33 @@ def main() -> int:
     for s in STAGES:
         a = out["stages"][s]["alone"]
         print(f"| {s} | {a['median_abs_px']:.3f} | {a['within_0_5px']:.1%} | {a['over_2px']:.1%} | {a['valid']:.1%} |")
+    if args.surgt:
+        out["surgt"] = surgt_table(Path(args.surgt), clips, args.tracker)
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=2, default=float))
     return 0
+
+
+def surgt_table(folder: Path, clips, tracker: str) -> dict:
+    """The clips as SurgT cases under folder (written once), each stage scored there by
+    `evaluate --3d`; prints the table and returns the summaries."""
+    for clip in clips:
+        case = folder / clip.name.split("/")[0]
+        if not (case / "info.yaml").is_file():
+            write_case_from_stereo_clip(clip.seq_dir, case)
+    print(f"\nThe same clips as SurgT cases ({folder}), 2-D tracks from {tracker}, scored by SurgT's ground truth "
+          "(every frame a keypoint is visible in both views):\n")
+    print("| disparity | 2-D error, mean (px) | 3-D error, mean / median (mm) | 3-D δavg (2-32 mm) | 3-D for |")
+    print("|---|---|---|---|---|")
+    results = {}
+    for s in STAGES:
+        r = evaluate(folder, tracker, folder / f"{tracker}_{s}.json", progress=False, three_d=True,
+                     disparity=s)["surgt"]
+        results[s] = r
+        e3 = r["error_3d_mm"]
+        print(f"| {s} | {r['error_2d_px']['mean']:.2f} | {e3['mean']:.2f} / {e3['median']:.2f} | "
+              f"{r['delta_avg_3d']:.3f} | {r['coverage_3d']:.1%} |")
+    return results
 
 
 if __name__ == "__main__":

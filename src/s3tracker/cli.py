@@ -227,8 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FFmpeg input option, repeatable (e.g. rtsp_transport=tcp, video_size=1280x1024)")
     t.set_defaults(func=cmd_track)
 
-    e = sub.add_parser("evaluate", help="STIR protocol (and TAP-Vid where dense ground truth exists)")
-    e.add_argument("dataset", help="folder holding STIR-layout clips (*/left*/seq*)")
+    e = sub.add_parser("evaluate", help="STIR protocol (and TAP-Vid where dense ground truth exists); "
+                                        "SurgT cases by their keypoints")
+    e.add_argument("dataset", help="folder holding STIR-layout clips (*/left*/seq*) or SurgT cases "
+                                   "(calibration.yaml, gt_rectified_*.yaml)")
     e.add_argument("--tracker", default="s3")
     e.add_argument("--json", required=True, help="output JSON; the STIRMetrics positions file is written beside it")
     e.add_argument("--checkpoint")
@@ -237,7 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--device", choices=["cpu", "cuda"])
     e.add_argument("--max-clips", type=_count(1), help="evaluate only the first N clips")
     e.add_argument("--3d", dest="three_d", action="store_true",
-                   help="stereo: the STIR 3-D protocol (mm) too; needs right/ and calib.json; writes OUT_positions3d.json")
+                   help="stereo: the STIR 3-D protocol (mm) too, needs right/ and calib.json, writes "
+                        "OUT_positions3d.json; on SurgT cases, the 3-D error of the keypoints")
     e.add_argument("--disparity", choices=["s3", "sgbm"], help="--3d: disparity stage (default s3, the learned one)")
     e.set_defaults(func=cmd_evaluate)
 

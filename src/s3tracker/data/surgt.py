@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import yaml
 
-from s3tracker.data.video import Video, open_video
+from s3tracker.data.video import Video, VideoWriter, open_video
 from s3tracker.errors import InputError
 
 STACKS = ("horizontal", "vertical")
@@ -357,3 +357,47 @@ def read_surgt(case_dir: str | os.PathLike) -> SurgtCase:
     return SurgtCase(case_dir=case_dir, video=video_path, calibration=calibration, info=info,
                      keypoints=keypoints, stack=stack, view_width=view_w, view_height=view_h,
                      num_frames=video.num_frames, fps=video.fps)
+
+
+def write_case_from_stereo_clip(left_seq: str | os.PathLike, out: str | os.PathLike, box: int = 16) -> Path:
+    """Write a generated stereo clip (`make-data --stereo`: a STIR-layout left sequence
+    whose groundtruth.npz has `tracks_right` and `visible_right`) as a SurgT case folder
+    `out`: `video.mp4` (left | right, losslessly re-encoded), `calibration.yaml` (M1, M2,
+    D1, D2, R, T in mm), `info.yaml` and one `gt_rectified_<k>.yaml` per query point, a
+    `box` px square around its exact position in each view (the generator's views are
+    rectified already), visible where it is visible in both views; no frame is difficult.
+    Returns `out`."""
+    from s3tracker.data.stereo import stir_calibration
+    from s3tracker.data.stir import read_stir_clip
+
+    clip = read_stir_clip(left_seq)
+    gt = clip.dense_gt
+    if clip.right_video is None or clip.calib is None or gt is None or "tracks_right" not in gt:
+        raise InputError(f"{left_seq}: not a generated stereo clip (make-data --stereo): needs right/, calib.json "
+                         "and groundtruth.npz with tracks_right")
+    left, right = open_video(clip.video), open_video(clip.right_video)
+    w, h = left.width, left.height
+    cal = stir_calibration(clip.calib, str(clip.seq_dir.parent.parent / "calib.json"))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with VideoWriter(out / "video.mp4", left.fps, 2 * w, h, crf=0) as wr:
+        for a, b in zip(left, right):
+            wr.write(np.hstack([a, b]))
+    fs = cv2.FileStorage(str(out / "calibration.yaml"), cv2.FILE_STORAGE_WRITE)
+    for name, value in (("M1", cal.K1), ("M2", cal.K2), ("D1", cal.D1.reshape(1, -1)), ("D2", cal.D2.reshape(1, -1)),
+                        ("R", cal.R), ("T", cal.T.reshape(1, 3))):
+        fs.write(name, np.asarray(value, np.float64))
+    fs.release()
+    both = np.asarray(gt["visible"], bool) & np.asarray(gt["visible_right"], bool)
+    names = []
+    for k in range(both.shape[1]):
+        entries = []
+        for t in range(both.shape[0]):
+            boxes = [[float(x - box / 2), float(y - box / 2), float(box), float(box)]
+                     for x, y in (gt["tracks"][t, k], gt["tracks_right"][t, k])]
+            entries.append([bool(both[t, k]), False, boxes if both[t, k] else None])
+        names.append(f"gt_rectified_{k}.yaml")
+        (out / names[-1]).write_text(yaml.safe_dump(entries))
+    (out / "info.yaml").write_text(yaml.safe_dump({"video_stack": "horizontal", "resolution": {"width": w, "height": h},
+                                                   "name_video": "video.mp4", "name_ground_truth": names}))
+    return out

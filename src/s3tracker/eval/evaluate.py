@@ -18,6 +18,12 @@ disparity stage `disparity`) and the JSON adds the STIR 3-D protocol (`s3tracker
 "stir3d" and "stir3d_control" (acc at 2-32 mm, delta_avg, epe in mm), "dense3d" (depth error
 and 3-D EPE, mm, against `points_3d` where the clip has it), "stereo_ms", and "positions3d",
 STIRMetrics' 3-D positions file OUT_positions3d.json.
+
+A dataset of SurgT cases (folders with calibration.yaml and gt_rectified_*.yaml) is scored
+by SurgT's ground truth instead (`s3tracker.eval.surgt`): {"tracker", "dataset", "protocol":
+"surgt", "n_cases", "surgt": {2-D error and acc; with --3d the 3-D error (mm), acc at 2-32 mm
+and coverage}, "cases": {case: its own summary}, "latency_ms"} (and "disparity", "stereo_ms"
+with --3d).
 """
 
 from __future__ import annotations
@@ -65,8 +71,14 @@ def positions3d_path(json_path: str | Path) -> Path:
 def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, tracker_options: dict | None = None,
              max_clips: int | None = None, progress: bool = True, three_d: bool = False,
              disparity: str = "s3") -> dict:
-    """Run one tracker over every STIR clip under `dataset`; write and return the results.
-    `three_d`: stereo tracking and the STIR 3-D protocol too (disparity stage `disparity`)."""
+    """Run one tracker over every STIR clip (or SurgT case) under `dataset`; write and return
+    the results. `three_d`: stereo tracking and the STIR 3-D protocol too (disparity stage
+    `disparity`); SurgT's 3-D error for SurgT cases."""
+    from s3tracker.eval.surgt import find_surgt_cases
+
+    if Path(dataset).is_dir() and (cases := find_surgt_cases(dataset)):
+        return evaluate_surgt(cases[:max_clips], tracker_name, json_path, tracker_options, progress, three_d,
+                              disparity, dataset)
     clips = find_stir_clips(dataset)[:max_clips]
     tracker = make_tracker(tracker_name, **(tracker_options or {}))
     stereo = None
@@ -129,3 +141,57 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
         print(f"{tracker_name} + {disparity} disparity: STIR 3-D delta_avg {s3d['delta_avg']:.3f}, "
               f"EPE {s3d['epe']:.2f} mm over {s3d['n_points']} points")
     return summary
+
+
+def evaluate_surgt(cases: list[Path], tracker_name: str, json_path: str | Path, tracker_options: dict | None = None,
+                   progress: bool = True, three_d: bool = False, disparity: str = "s3",
+                   dataset: str | Path | None = None) -> dict:
+    """SurgT cases (folders) scored by their ground truth (`s3tracker.eval.surgt`); write and
+    return the results. `three_d`: stereo tracking (disparity stage `disparity`) and the
+    3-D error too."""
+    from s3tracker.data.surgt import read_surgt
+    from s3tracker.eval.surgt import case_errors, surgt_summary, surgt_truth
+    from s3tracker.tracking.stereo import StereoTracker, make_disparity, open_stereo
+
+    tracker = make_tracker(tracker_name, **(tracker_options or {}))
+    stage = make_disparity(disparity, tracker, (tracker_options or {}).get("device", "cpu")) if three_d else None
+    check_writable(json_path)
+    e2s, e3s, widths, latencies, stereo_ms, per_case = [], [], [], [], [], {}
+    for case_dir in tqdm(cases, desc=f"evaluate[{tracker_name}]", unit="case", disable=not progress):
+        src = open_stereo(case_dir)
+        truth = surgt_truth(read_surgt(case_dir), src.rect)
+        if stage is None:
+            result = tracker.track((left for left, _ in src.pairs()), truth.queries, progress=progress)
+            e2, e3 = case_errors(truth, result.tracks)
+        else:
+            result = StereoTracker(tracker, src.rect, stage).track(src.pairs(), truth.queries, total=src.length,
+                                                                   progress=progress)
+            e2, e3 = case_errors(truth, result.tracks, result.points_3d)     # NaN where hidden
+            e3s.append(e3)
+            stereo_ms.append(result.stereo_ms)
+        e2s.append(e2)
+        widths.append(src.width)
+        latencies.append(result.latency_ms[WARMUP_FRAMES:] if len(result.latency_ms) > WARMUP_FRAMES
+                         else result.latency_ms)
+        per_case[str(case_dir)] = surgt_summary([e2], None if stage is None else [e3], [src.width])
+    summary = {"tracker": tracker_name, "dataset": str(dataset if dataset is not None else cases[0].parent),
+               "protocol": "surgt", "n_cases": len(cases),
+               "surgt": surgt_summary(e2s, None if stage is None else e3s, widths), "cases": per_case,
+               "latency_ms": latency_summary(np.concatenate(latencies), warmup=0)}
+    if stage is not None:
+        summary.update(disparity=disparity, stereo_ms=latency_summary(np.concatenate(stereo_ms), warmup=0))
+    with atomic_output(json_path) as tmp:
+        tmp.write_text(json.dumps(_clean(summary), indent=2))
+    s = summary["surgt"]
+    line = (f"{tracker_name}: SurgT 2-D error {_fmt(s['error_2d_px'])} px, delta_avg {s['delta_avg_2d']:.3f} "
+            f"over {s['n_scored']} keypoint-frames in {len(cases)} cases")
+    if stage is not None:
+        line += (f"; 3-D error {_fmt(s['error_3d_mm'])} mm, delta_avg {s['delta_avg_3d']:.3f}, "
+                 f"3-D for {s['coverage_3d']:.0%}")
+    print(line + f" -> {json_path}")
+    return summary
+
+
+def _fmt(stats: dict | None) -> str:
+    """'mean (median m)' of an error summary, or 'n/a'."""
+    return "n/a" if stats is None else f"{stats['mean']:.2f} (median {stats['median']:.2f})"
