@@ -40,6 +40,9 @@ REFACTORS = [
     "6e244a6",  # checkpoints serialised in memory (write_safetensors)
     "7d6a49e",  # the coarse flow computed once when support gives every guess
     "e1a772e",  # s3: two long lines wrapped
+    "5a58cec",  # benchmarks take their seed ranges from data/seeds.py
+    "aae37da",  # the trainers' options share RunOptions
+    "4d95581",  # benchmarks: one script loader, shared clip-size and tracker-check helpers
 ]
 
 
