@@ -8,9 +8,9 @@ Generates the evaluation set if it is not there yet (`s3tracker make-data data/e
 used for training), runs `s3tracker evaluate` for each tracker, prints a Markdown table
 (STIR delta_avg and EPE, TAP-Vid delta_avg, AJ and OA, ms/frame median and P95), and
 draws STIR accuracy against threshold to docs/stir_accuracy.png. `--ablation` runs the
-rows of `ABLATION` instead (s3 with one part switched: neighbour support, references, fine
-stage, refinement)
-and prints STIR delta_avg, AJ, OA and ms/frame for each.
+rows of `ABLATION` instead (s3 with one part switched: milestone reference, neighbour
+support, references, fine stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame
+for each.
 """
 
 from __future__ import annotations
@@ -28,10 +28,11 @@ from s3tracker.eval.metrics import STIR_THRESHOLDS
 
 
 ABLATION: list[tuple[str, str, dict]] = [
-    ("s3 (default: both references, neighbour support, fine on, refinement off)", "s3", {}),
+    ("s3 (default: all references, neighbour support, fine on, refinement off)", "s3", {}),
+    ("no milestone reference", "s3", {"milestone_every": 0}),
     ("no neighbour support", "s3", {"support": False}),
     ("support without the slip check", "s3", {"slip_threshold": 0.0}),
-    ("chained only", "s3", {"references": "chain"}),
+    ("chained and milestone only", "s3", {"references": "chain"}),
     ("direct only", "s3", {"references": "direct"}),
     ("fine stage off", "s3", {"fine": False}),
     ("refinement on (s3-lk)", "s3", {"refine": True}),

@@ -132,10 +132,27 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
     assert err_chained > 2 * err_rollback
 
 
-@pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}, {"support_sigma": 0}, {"slip_threshold": -1}])
-def test_bad_rollback_and_support_options_are_refused(options):
+@pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}, {"support_sigma": 0},
+                                     {"slip_threshold": -1}, {"milestone_every": -1}])
+def test_bad_rollback_support_and_milestone_options_are_refused(options):
     with pytest.raises(InputError):
         make_tracker("s3", **options)
+
+
+def test_milestone_reference_moves_only_every_k_frames():
+    """The milestone reference is the chained one as it stood at the last multiple of
+    milestone_every; in between it stays while the chained one follows the tissue."""
+    session = _trained(milestone_every=4, visibility=False).online(np.array([[0, 60, 60], [0, 90, 70]], np.float64))
+    previous = None
+    for t, frame in enumerate(shifting(10, step=2.0)):
+        session.step(frame)
+        m, c = session.mref.xy.clone(), session.cref.xy.clone()
+        if t % 4 == 0:
+            assert torch.equal(m, c)
+        else:
+            assert torch.equal(m, previous) and not torch.equal(m, c)
+        previous = m
+    assert session.cref.xy[0, 0] > session.mref.xy[0, 0] + 1.0      # frame 9's reference, frame 8's milestone
 
 
 def test_options_are_keyword_only_frozen_and_checked():

@@ -139,6 +139,11 @@ class Reference:
     def select(self, idx: torch.Tensor) -> "Reference":
         return Reference(self.desc[idx], self.fmap[idx], self.centre[idx], self.xy[idx])
 
+    def empty(self, n: int) -> "Reference":
+        """A zero-filled store for n points, shaped like this one (filled by `update`)."""
+        parts = (self.desc, self.fmap, self.centre, self.xy)
+        return Reference(*(t.new_zeros((n,) + tuple(t.shape[1:])) for t in parts))
+
     def update(self, idx: torch.Tensor, other: "Reference") -> None:
         """Overwrite the entries idx (m,) with `other` (m entries), in place."""
         for name in ("desc", "fmap", "centre", "xy"):

@@ -6,11 +6,14 @@ random-walk flow at its position (`model.matching.flow_at`): the coarse match. T
 
 1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
    coarse match, learned local features of the full-resolution frame (2 px per sample at
-   1280 wide) are matched against two references of the point, its query frame (direct,
-   no drift) and its last visible frame (chained); the candidate with the smaller
-   forward-backward error wins (the direct one on ties), read once more in a window
-   re-centred on it. `references` = "direct" or "chain" keeps one of them. Positions are
-   never rounded to nodes or samples.
+   1280 wide) are matched against references of the point: its query frame (direct, no
+   drift), its last visible frame (chained) and, with the chained one, its milestone
+   frame (the chained reference as it stood at the last multiple of `milestone_every`
+   (8) frames, as MFT keeps references further back: its drift grows one step per 8
+   frames, not per frame); the candidate with the smallest forward-backward error wins
+   (the direct one within a sample), read once more in a window re-centred on it.
+   `references` = "direct" or "chain" keeps one kind. Positions are never rounded to
+   nodes or samples.
    Optional classical polish (`refine`, off by default, on in `s3-lk`): a photometric
    (Lucas-Kanade) fit of the patch around the point from the previous frame, rejected
    when it moves the point by more than `max_refine` coarse nodes.
@@ -106,8 +109,9 @@ class S3Options:
     Parts: visibility (cycle check + classifier + rollback), fine (the fine stage, when its
     checkpoint exists), refine (the Lucas-Kanade polish, settings `lk`).
     Coarse read-out: radius (nodes of the soft-argmax window), logit_scale.
-    Fine stage: references ("both", "direct", "chain"), fine_threshold (forward-backward
-    samples), recentre (read once more around the winner).
+    Fine stage: references ("both", "direct", "chain"), milestone_every (frames between the
+    updates of the milestone reference, a third candidate beside the chained one; 0: none),
+    fine_threshold (forward-backward samples), recentre (read once more around the winner).
     Refinement: max_refine (coarse nodes a refined point may move from its coarse match), lk.
     Visibility: cycle_threshold (working-resolution px, without the fine stage),
     classifier_threshold (a visible point is lost below it), refind_threshold (a hidden point
@@ -134,10 +138,11 @@ class S3Options:
     support: bool = True
     support_sigma: float = 0.2
     slip_threshold: float = 3.0
+    milestone_every: int = 8
 
     def __post_init__(self):
-        if self.refind_every < 1 or self.max_anchors < 0:
-            raise InputError("refind_every must be at least 1 and max_anchors at least 0")
+        if self.refind_every < 1 or self.max_anchors < 0 or self.milestone_every < 0:
+            raise InputError("refind_every must be at least 1, max_anchors and milestone_every at least 0")
         if not self.support_sigma > 0 or not self.slip_threshold >= 0:
             raise InputError("support_sigma must be positive and slip_threshold at least 0")
         if self.references not in REFERENCES:
@@ -225,6 +230,7 @@ class S3Session(OnlineSession):
         self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1] (fine stage)
         self.qref = None                                # fine references at the query frames (N points)
         self.cref = None                                # fine references at the last visible frame (N points)
+        self.mref = None                                # fine references at the last milestone frame (N points)
 
     # ---- per-frame pieces ------------------------------------------------------------
     @torch.inference_mode()
@@ -268,17 +274,20 @@ class S3Session(OnlineSession):
     def _fine(self, idx: np.ndarray, guess: np.ndarray, chained: bool) -> tuple[np.ndarray, np.ndarray]:
         """The fine stage for points idx around guesses (n, 2) px -> (positions (n, 2), forward-
         backward error (n,) px). Candidates: the direct match from each point's query frame
-        and (when `chained`) the match from its last visible frame; the per-point choice is
-        the fine matcher's. Chained, the references of points found visible move on to this
-        frame (`_move_references`), from `self.new_ref`."""
+        and (when `chained`) the matches from its last visible frame and from its milestone
+        frame; the per-point choice is the fine matcher's. Chained, the references of points
+        found visible move on to this frame (`_move_references`), from `self.new_ref`."""
         t = torch.from_numpy(idx).to(self.tk.device)
         refs = []
         if self.opt.references in ("both", "direct") or not chained:
             refs.append(self.qref.select(t))
         if chained and self.opt.references in ("both", "chain"):
             refs.append(self.cref.select(t))
+            if self.opt.milestone_every:
+                refs.append(self.mref.select(t))
         with self.timer("fine"):
-            xy, fb, _, _, self.new_ref = self.tk.fine.match(refs, self.frame, torch.from_numpy(guess).to(self.tk.device))
+            guess_t = torch.from_numpy(guess).to(self.tk.device)
+            xy, fb, _, _, self.new_ref = self.tk.fine.match(refs, self.frame, guess_t)
         return xy.cpu().numpy().astype(np.float32), fb.cpu().numpy()
 
     def _match(self, g0: torch.Tensor, g1: torch.Tensor, gray0: np.ndarray, gray1: np.ndarray,
@@ -340,17 +349,12 @@ class S3Session(OnlineSession):
     def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
         self.anchor_t[joining] = -1
         if self.tk.fine is not None:
-            from s3tracker.model.fine import Reference
-
             at = torch.from_numpy(np.flatnonzero(joining)).to(self.tk.device)
             ref = self.tk.fine.reference(self.frame, torch.from_numpy(self.xy[joining]).to(self.tk.device))
             if self.qref is None:
-                n = len(self.queries)
-                empty = lambda x: x.new_zeros((n,) + tuple(x.shape[1:]))
-                self.qref = Reference(*(empty(getattr(ref, k)) for k in ("desc", "fmap", "centre", "xy")))
-                self.cref = Reference(*(empty(getattr(ref, k)) for k in ("desc", "fmap", "centre", "xy")))
-            self.qref.update(at, ref)
-            self.cref.update(at, ref)
+                self.qref, self.cref, self.mref = (ref.empty(len(self.queries)) for _ in range(3))
+            for store in (self.qref, self.cref, self.mref):
+                store.update(at, ref)
         if self.tk.classifier is not None:
             patches = self._patches(self.xy[joining])
             if self.ref is None:
@@ -471,10 +475,14 @@ class S3Session(OnlineSession):
 
     def _move_references(self, idx: np.ndarray, found: np.ndarray) -> None:
         """The fine stage's chained references of points idx[found] move to this frame (from
-        the last `_fine` call, whose points were idx)."""
+        the last `_fine` call, whose points were idx), and so do their milestone references
+        on every `milestone_every`-th frame."""
         if self.tk.fine is not None and found.any():
             keep = torch.from_numpy(np.flatnonzero(found)).to(self.tk.device)
-            self.cref.update(torch.from_numpy(idx).to(self.tk.device)[keep], self.new_ref.select(keep))
+            at, ref = torch.from_numpy(idx).to(self.tk.device)[keep], self.new_ref.select(keep)
+            self.cref.update(at, ref)
+            if self.opt.milestone_every and self.t % self.opt.milestone_every == 0:
+                self.mref.update(at, ref)
 
     def _anchor_lost(self, idx: np.ndarray, old: np.ndarray, was_visible: np.ndarray, visible: np.ndarray) -> None:
         """Points idx lost on this frame get the previous frame as their anchor (kept with its
