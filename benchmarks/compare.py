@@ -28,11 +28,11 @@ from s3tracker.eval.metrics import STIR_THRESHOLDS
 
 
 ABLATION: list[tuple[str, str, dict]] = [
-    ("s3 (default: all references, neighbour support, fine on, refinement off)", "s3", {}),
-    ("no milestone reference", "s3", {"milestone_every": 0}),
+    ("s3 (default: both references, neighbour support, fine on, refinement off)", "s3", {}),
+    ("a milestone reference every 8 frames", "s3", {"milestone_every": 8}),
     ("no neighbour support", "s3", {"support": False}),
     ("support without the slip check", "s3", {"slip_threshold": 0.0}),
-    ("chained and milestone only", "s3", {"references": "chain"}),
+    ("chained only", "s3", {"references": "chain"}),
     ("direct only", "s3", {"references": "direct"}),
     ("fine stage off", "s3", {"fine": False}),
     ("refinement on (s3-lk)", "s3", {"refine": True}),

@@ -11,7 +11,7 @@ clip set through one tracker setting and prints TAP-Vid occlusion accuracy (OA),
 Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a Markdown table. The
 rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alone, no
 rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
-fine`: the fine stage's forward-backward threshold, its references (milestone every 0, 4, 16
+fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
 frames), and refinement on/off.
 `--sweep support`: neighbour support off, the slip check off or at 2 samples, and sigma.
 """
@@ -54,10 +54,10 @@ FINE_SETTINGS: list[tuple[str, str, dict]] = [
     ("fine FB 1 sample", "s3", {"fine_threshold": 1.0}),
     ("fine FB 4 samples", "s3", {"fine_threshold": 4.0}),
     ("fine FB 8 samples", "s3", {"fine_threshold": 8.0}),
-    ("chained and milestone only", "s3", {"references": "chain"}),
+    ("chained only", "s3", {"references": "chain"}),
     ("direct only", "s3", {"references": "direct"}),
-    ("no milestone reference", "s3", {"milestone_every": 0}),
     ("milestone every 4 frames", "s3", {"milestone_every": 4}),
+    ("milestone every 8 frames", "s3", {"milestone_every": 8}),
     ("milestone every 16 frames", "s3", {"milestone_every": 16}),
     ("no re-centred read", "s3", {"recentre": False}),
 ]

@@ -7,13 +7,13 @@ random-walk flow at its position (`model.matching.flow_at`): the coarse match. T
 1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
    coarse match, learned local features of the full-resolution frame (2 px per sample at
    1280 wide) are matched against references of the point: its query frame (direct, no
-   drift), its last visible frame (chained) and, with the chained one, its milestone
-   frame (the chained reference as it stood at the last multiple of `milestone_every`
-   (8) frames, as MFT keeps references further back: its drift grows one step per 8
-   frames, not per frame); the candidate with the smallest forward-backward error wins
-   (the direct one within a sample), read once more in a window re-centred on it.
-   `references` = "direct" or "chain" keeps one kind. Positions are never rounded to
-   nodes or samples.
+   drift) and its last visible frame (chained); the candidate with the smaller
+   forward-backward error wins (the direct one within a sample), read once more in a
+   window re-centred on it. `references` = "direct" or "chain" keeps one kind. Optional
+   (`milestone_every` K > 0, off by default): a third candidate beside the chained one,
+   the chained reference as it stood at the last multiple of K frames, as MFT keeps
+   references further back (it helped the synthetic validation clips and hurt the real
+   round trip: `docs/fine_stage.md`). Positions are never rounded to nodes or samples.
    Optional classical polish (`refine`, off by default, on in `s3-lk`): a photometric
    (Lucas-Kanade) fit of the patch around the point from the previous frame, rejected
    when it moves the point by more than `max_refine` coarse nodes.
@@ -138,7 +138,7 @@ class S3Options:
     support: bool = True
     support_sigma: float = 0.2
     slip_threshold: float = 3.0
-    milestone_every: int = 8
+    milestone_every: int = 0
 
     def __post_init__(self):
         if self.refind_every < 1 or self.max_anchors < 0 or self.milestone_every < 0:
@@ -230,7 +230,7 @@ class S3Session(OnlineSession):
         self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1] (fine stage)
         self.qref = None                                # fine references at the query frames (N points)
         self.cref = None                                # fine references at the last visible frame (N points)
-        self.mref = None                                # fine references at the last milestone frame (N points)
+        self.mref = None                                # ... at the last milestone frame (with milestone_every)
 
     # ---- per-frame pieces ------------------------------------------------------------
     @torch.inference_mode()
@@ -352,8 +352,10 @@ class S3Session(OnlineSession):
             at = torch.from_numpy(np.flatnonzero(joining)).to(self.tk.device)
             ref = self.tk.fine.reference(self.frame, torch.from_numpy(self.xy[joining]).to(self.tk.device))
             if self.qref is None:
-                self.qref, self.cref, self.mref = (ref.empty(len(self.queries)) for _ in range(3))
-            for store in (self.qref, self.cref, self.mref):
+                n = len(self.queries)
+                self.qref, self.cref = ref.empty(n), ref.empty(n)
+                self.mref = ref.empty(n) if self.opt.milestone_every else None
+            for store in filter(None, (self.qref, self.cref, self.mref)):
                 store.update(at, ref)
         if self.tk.classifier is not None:
             patches = self._patches(self.xy[joining])
