@@ -74,7 +74,6 @@ points green, GT-hidden red, the occluders' outline yellow.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import zlib
@@ -526,14 +525,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"real_occlusion: error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     report = {"config": vars(args), "trackers": trackers, "machine": machine, "sequence": seq.info,
               "instruments": [asdict(inst) for inst in seq.instruments],
               "thresholds_px256": list(TAPVID_THRESHOLDS), "results": results}
-    (out / "real_occlusion.json").write_text(json.dumps(report, indent=1, default=float))
     text = table(results)
-    (out / "table.md").write_text(text + "\n")
+    out = rt.save_report(Path(args.out), "real_occlusion.json", report, text)
     i = seq.info
     peaks = ", ".join(f"{100 * st['peak_hidden_share']:.0f} %" for st in i["instruments"])
     mode = "static: exact GT" if seq.static else "NOT static: the GT ignores the clip's own motion"

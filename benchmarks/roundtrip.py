@@ -464,6 +464,14 @@ def prepare(names: Sequence[str] | None, threads: int, device: str) -> tuple[lis
     return trackers, machine
 
 
+def save_report(out: Path, name: str, report: dict, text: str) -> Path:
+    """Write report as out/name (JSON) and the Markdown tables text as out/table.md -> out."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / name).write_text(json.dumps(report, indent=1, default=float))
+    (out / "table.md").write_text(text + "\n")
+    return out
+
+
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
@@ -491,13 +499,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"roundtrip: error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    report = {"config": {k: v for k, v in vars(args).items()}, "trackers": trackers, "machine": machine,
+    report = {"config": vars(args), "trackers": trackers, "machine": machine,
               "thresholds_px640": list(THRESHOLDS), "clips": {c.name: c.info for c in clips}, "results": results}
-    (out / "roundtrip.json").write_text(json.dumps(report, indent=1))
     text = table(results) + "\n\nPer clip (δavg / EPE px at 640 width):\n\n" + clip_table(results, clips)
-    (out / "table.md").write_text(text + "\n")
+    out = save_report(Path(args.out), "roundtrip.json", report, text)
     steps = ", ".join(f"{c.name} {c.info['size']} {c.info['steps']} frames {c.info['points']} pts "
                       f"(GT moves {c.info['gt_displacement_px640']['mean']:.1f} px mean)" for c in clips)
     print(f"\nRound trips: {steps}\nThresholds and EPE in px at 640 px width; {machine}\n")
