@@ -183,7 +183,8 @@ def evaluate_surgt(cases: list[Path], tracker_name: str, json_path: str | Path, 
     with atomic_output(json_path) as tmp:
         tmp.write_text(json.dumps(_clean(summary), indent=2))
     s = summary["surgt"]
-    line = (f"{tracker_name}: SurgT 2-D error {_fmt(s['error_2d_px'])} px, delta_avg {s['delta_avg_2d']:.3f} "
+    who = tracker_name if stage is None else f"{tracker_name} + {disparity} disparity"
+    line = (f"{who}: SurgT 2-D error {_fmt(s['error_2d_px'])} px, delta_avg {s['delta_avg_2d']:.3f} "
             f"over {s['n_scored']} keypoint-frames in {len(cases)} cases")
     if stage is not None:
         line += (f"; 3-D error {_fmt(s['error_3d_mm'])} mm, delta_avg {s['delta_avg_3d']:.3f}, "
