@@ -155,6 +155,22 @@ def test_milestone_reference_moves_only_every_k_frames():
     assert session.cref.xy[0, 0] > session.mref.xy[0, 0] + 1.0      # frame 9's reference, frame 8's milestone
 
 
+@pytest.mark.parametrize("guess, encodes", [("velocity", 0), ("coarse", 8)])
+def test_the_velocity_guess_needs_no_coarse_encoding(guess, encodes, monkeypatch):
+    """Points that all have neighbours are guessed from their neighbours' last motion, so the
+    coarse network never runs; the coarse guess encodes every frame."""
+    tracker = _trained(guess=guess, visibility=False)
+    calls = []
+    real = tracker.model.encode
+    monkeypatch.setattr(tracker.model, "encode", lambda x: calls.append(1) or real(x))
+    ys, xs = np.mgrid[50:91:20, 50:111:30]
+    q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1).astype(np.float64)
+    tracks, visible = tracker.track(shifting(8, step=2.0), q)
+    assert len(calls) == encodes
+    np.testing.assert_allclose(tracks[-1], q[:, 1:] + [14.0, 0.0], atol=1.5)
+    assert visible.all()
+
+
 def test_options_are_keyword_only_frozen_and_checked():
     with pytest.raises(TypeError):
         S3Tracker.load(default_checkpoint(), "cpu")            # the device can no longer pass for a path
@@ -165,6 +181,8 @@ def test_options_are_keyword_only_frozen_and_checked():
         options.refine = False                                  # frozen
     with pytest.raises(InputError):
         S3Options(references="sideways")
+    with pytest.raises(InputError):
+        S3Options(guess="sideways")
     with pytest.raises(InputError):
         make_tracker("s3", no_such_option=1)
     assert make_tracker("s3-lk", fine=False).options == S3Options(refine=True, fine=False)

@@ -1,8 +1,9 @@
 """Tracker `s3`: the S3-Tracker network behind the tracker interface, streaming.
 
 Every frame is resized to the model's working size and encoded once (CNN + positions).
-Each new frame forms a pair with the previous one, and each point moves by the
-random-walk flow at its position (`model.matching.flow_at`): the coarse match. Then, per point:
+Each new frame forms a pair with the previous one, and a point moves by the random-walk
+flow at its position (`model.matching.flow_at`): the coarse match, used where a point has
+no neighbours to guess from (3 below). Then, per point:
 
 1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
    coarse match, learned local features of the full-resolution frame (2 px per sample at
@@ -30,9 +31,13 @@ random-walk flow at its position (`model.matching.flow_at`): the coarse match. T
       passing for the point.
 3. Neighbour support (`support`; `docs/fine_stage.md`): tissue moves smoothly, so the
    points tracked together support each other. A visible point's fine search is centred
-   where the weighted median of its neighbours' coarse matches carries it (weights
-   exp(-d^2 / 2 sigma^2), sigma = `support_sigma` (0.2) x the frame width), so an
-   instrument that drags a few coarse matches drags no point with it; a point whose fine
+   where the weighted median of its neighbours' motion carries it (weights
+   exp(-d^2 / 2 sigma^2), sigma = `support_sigma` (0.2) x the frame width): with `guess`
+   "velocity" (the default) their moves on the previous frame, with "coarse" their coarse
+   matches on this one (the validation clips chose the velocity, and it spares the coarse
+   network on frames where every point has neighbours: `Encoding` and `LazyPair` compute
+   it only when a point needs it). A median ignores the few points an instrument drags
+   along; a point whose fine
    match leaves the motion of its neighbours by more than `slip_threshold` (3) samples has
    slipped onto a look-alike and is put where they carry it. A hidden point is carried by
    its visible neighbours and searched for there on every frame (both references, the same
@@ -79,6 +84,7 @@ DEFAULT_CHECKPOINT = "s3_small.safetensors"
 DEFAULT_VISIBILITY = "visibility.safetensors"
 DEFAULT_FINE = "fine.safetensors"
 REFERENCES = ("both", "direct", "chain")
+GUESSES = ("velocity", "coarse")
 
 
 def _packaged(name: str) -> Path:
@@ -116,7 +122,9 @@ class S3Options:
     Visibility: cycle_threshold (working-resolution px, without the fine stage),
     classifier_threshold (a visible point is lost below it), refind_threshold (a hidden point
     is visible again at it). Neighbour support: support, support_sigma (x frame width),
-    slip_threshold (fine samples; 0: no slip check). Rollback (points without support):
+    slip_threshold (fine samples; 0: no slip check), guess (where a visible point's fine
+    search is centred: "velocity", its neighbours' motion on the previous frame, or
+    "coarse", their coarse matches on this one). Rollback (points without support):
     refind_every (frames between re-finding tries per anchor, >= 1), max_anchors (anchor
     frames kept, >= 0)."""
 
@@ -139,12 +147,15 @@ class S3Options:
     support_sigma: float = 0.2
     slip_threshold: float = 3.0
     milestone_every: int = 0
+    guess: str = "velocity"
 
     def __post_init__(self):
         if self.refind_every < 1 or self.max_anchors < 0 or self.milestone_every < 0:
             raise InputError("refind_every must be at least 1, max_anchors and milestone_every at least 0")
         if not self.support_sigma > 0 or not self.slip_threshold >= 0:
             raise InputError("support_sigma must be positive and slip_threshold at least 0")
+        if self.guess not in GUESSES:
+            raise InputError(f"guess must be one of {', '.join(GUESSES)}, got {self.guess!r}")
         if self.references not in REFERENCES:
             raise InputError(f"references must be one of {', '.join(REFERENCES)}, got {self.references!r}")
         if not isinstance(self.lk, LKSettings):
@@ -215,16 +226,48 @@ def build(checkpoint: str | Path | None = None, *, device: str = "cpu",
                           fine_checkpoint=fine_checkpoint, options=S3Options(**options))
 
 
+class Encoding:
+    """A frame's coarse encoding (1, d, h, w), computed on first use from its working-size
+    image (1, 3, h, w): with the velocity guess, a frame whose points all have neighbours
+    needs none."""
+
+    def __init__(self, model: S3Net, image: torch.Tensor, timer):
+        self.model, self.image, self.timer, self._value = model, image, timer, None
+
+    @torch.inference_mode()
+    def get(self) -> torch.Tensor:
+        if self._value is None:
+            with self.timer("encoder"):
+                self._value = self.model.encode(self.image)
+        return self._value
+
+
+class LazyPair:
+    """The pair transformer's output for two `Encoding`s, computed on first call."""
+
+    def __init__(self, model: S3Net, e0: Encoding, e1: Encoding, timer, section: str):
+        self.model, self.e0, self.e1, self.timer, self.section, self._value = model, e0, e1, timer, section, None
+
+    @torch.inference_mode()
+    def __call__(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if self._value is None:
+            g0, g1 = self.e0.get(), self.e1.get()
+            with self.timer(self.section):
+                self._value = self.model.pair(g0, g1)
+        return self._value
+
+
 class S3Session(OnlineSession):
     def __init__(self, tracker: S3Tracker, queries: np.ndarray):
         super().__init__(queries)
         self.tk, self.opt = tracker, tracker.options
         n = len(self.queries)
-        self.prev: torch.Tensor | None = None          # (1, d, h, w) encoding of the previous frame
+        self.prev: Encoding | None = None              # the previous frame's coarse encoding
+        self.velocity = np.zeros((n, 2), np.float32)    # (N, 2) px, each point's last move while visible
         self.prev_gray: np.ndarray | None = None       # (H, W) uint8, for refinement
         self.anchor_t = np.full(n, -1, dtype=np.int64)  # (N,) anchor frame of hidden points, -1 = chaining
         self.anchor_xy = np.zeros((n, 2), np.float32)   # (N, 2) position at the anchor frame
-        self.anchors: dict[int, tuple[torch.Tensor, np.ndarray]] = {}   # frame -> (encoding, grey)
+        self.anchors: dict[int, tuple[Encoding, np.ndarray]] = {}   # frame -> (encoding, grey)
         self.ref: torch.Tensor | None = None            # (N, 3, P, P) patches at the query frames
         self.image: torch.Tensor | None = None          # (1, 3, h, w) current frame at working size, [0, 1]
         self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1] (fine stage)
@@ -234,7 +277,7 @@ class S3Session(OnlineSession):
 
     # ---- per-frame pieces ------------------------------------------------------------
     @torch.inference_mode()
-    def _encode(self, frame: np.ndarray) -> torch.Tensor:
+    def _encode(self, frame: np.ndarray) -> "Encoding":
         self.height, self.width = frame.shape[:2]
         h, w = self.tk.model.config.image_size
         with self.timer("resize"):
@@ -243,8 +286,7 @@ class S3Session(OnlineSession):
             self.image = x
             if self.tk.fine is not None:
                 self.frame = torch.from_numpy(frame).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
-        with self.timer("encoder"):
-            return self.tk.model.encode(x)
+        return Encoding(self.tk.model, x, self.timer)
 
     def _work_scale(self) -> float:
         """Working-resolution pixels per video pixel (at most 1: a video smaller than the
@@ -290,11 +332,11 @@ class S3Session(OnlineSession):
             xy, fb, _, _, self.new_ref = self.tk.fine.match(refs, self.frame, guess_t)
         return xy.cpu().numpy().astype(np.float32), fb.cpu().numpy()
 
-    def _match(self, g0: torch.Tensor, g1: torch.Tensor, gray0: np.ndarray, gray1: np.ndarray,
-               start: np.ndarray, idx: np.ndarray, chained: bool = True, guess: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _match(self, pair: LazyPair, gray0: np.ndarray, gray1: np.ndarray, start: np.ndarray, idx: np.ndarray,
+               chained: bool = True, guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Track points idx from `start` (n, 2) in frame 0 of a pair (the previous frame when
-        `chained`, else an anchor) to frame 1 -> (positions (n, 2), consistent (n,) bool,
+        `chained`, else an anchor; `pair` gives its transformed features when the coarse
+        match is needed) to frame 1 -> (positions (n, 2), consistent (n,) bool,
         probability (n,) float). `guess` (n, 2) px, NaN rows allowed: where the fine stage
         searches instead of the coarse match. Consistent: inside the frame and (with
         visibility on) the fine stage's forward-backward error is at most `fine_threshold`
@@ -303,6 +345,7 @@ class S3Session(OnlineSession):
         at its new position (1 without a classifier or with visibility off)."""
         coarse = guess
         if coarse is None or not np.isfinite(coarse).all():
+            g0, g1 = pair()
             with self.timer("matching"):
                 flow = start + self._flow(g0, g1, start)
             coarse = flow if coarse is None else np.where(np.isfinite(coarse), coarse, flow).astype(np.float32)
@@ -318,6 +361,7 @@ class S3Session(OnlineSession):
             if fb is not None:
                 ok &= fb <= self.opt.fine_threshold * self.tk.fine.step(self.width)
             else:
+                g0, g1 = pair()
                 back = self._refine(gray1, gray0, new, new + self._flow(g1, g0, new))
                 ok &= np.linalg.norm(back - start, axis=1) * self._work_scale() <= self.opt.cycle_threshold
             if self.tk.classifier is not None and len(idx):
@@ -348,6 +392,7 @@ class S3Session(OnlineSession):
 
     def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
         self.anchor_t[joining] = -1
+        self.velocity[joining] = 0.0
         if self.tk.fine is not None:
             at = torch.from_numpy(np.flatnonzero(joining)).to(self.tk.device)
             ref = self.tk.fine.reference(self.frame, torch.from_numpy(self.xy[joining]).to(self.tk.device))
@@ -375,14 +420,13 @@ class S3Session(OnlineSession):
         self.prev, self.prev_gray = cur, gray
 
     # ---- the steps of _advance -------------------------------------------------------
-    def _chain(self, cur: torch.Tensor, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _chain(self, cur: Encoding, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Chaining: every started point from the previous frame to this one (encoding cur,
         grey image gray); positions and visibility (by `_hysteresis`) updated in place ->
         (idx (n,) the points, old (n, 2) their previous positions, was_visible (n,),
         visible (n,)). Visible points go first, hidden ones after them (`_chain_visible`,
         `_chain_hidden`)."""
-        with self.timer("transformer"):
-            pair = self.tk.model.pair(self.prev, cur)
+        pair = LazyPair(self.tk.model, self.prev, cur, self.timer, "transformer")
         idx = np.flatnonzero(self.started)
         old = self.xy[idx].copy()
         was_visible = self.visible[idx]
@@ -392,10 +436,12 @@ class S3Session(OnlineSession):
             new[v], visible[v] = self._chain_visible(pair, gray, idx[v], old[v])
         if len(h):
             new[h], visible[h] = self._chain_hidden(pair, gray, idx[h], old[h], old[v], new[v], visible[v])
+        moved = was_visible & visible
+        self.velocity[idx[moved]] = new[moved] - old[moved]
         self.xy[idx], self.visible[idx] = new, visible
         return idx, old, was_visible, visible
 
-    def _chain_visible(self, pair: tuple[torch.Tensor, torch.Tensor], gray: np.ndarray, idx: np.ndarray,
+    def _chain_visible(self, pair: LazyPair, gray: np.ndarray, idx: np.ndarray,
                        old: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Visible points idx at old (n, 2) -> (positions (n, 2), visible (n,)). With `support`,
         the fine stage searches around where the points' neighbours' coarse matches carry them
@@ -405,10 +451,13 @@ class S3Session(OnlineSession):
         chained reference stays where it was."""
         guess = None
         if self.opt.support:
-            with self.timer("matching"):
-                coarse = old + self._flow(*pair, old)
-            guess = self._carried(old, coarse, np.ones(len(idx), bool), old)
-        new, ok, prob = self._match(*pair, self.prev_gray, gray, old, idx, guess=guess)
+            if self.opt.guess == "velocity":
+                moved = old + self.velocity[idx]
+            else:
+                with self.timer("matching"):
+                    moved = old + self._flow(*pair(), old)
+            guess = self._carried(old, moved, np.ones(len(idx), bool), old)
+        new, ok, prob = self._match(pair, self.prev_gray, gray, old, idx, guess=guess)
         visible = self._hysteresis(ok, prob, np.ones(len(idx), bool))
         keep = visible
         if self.opt.support and self.opt.slip_threshold > 0:
@@ -418,7 +467,7 @@ class S3Session(OnlineSession):
         self._move_references(idx, keep)
         return new, visible
 
-    def _chain_hidden(self, pair: tuple[torch.Tensor, torch.Tensor], gray: np.ndarray, idx: np.ndarray,
+    def _chain_hidden(self, pair: LazyPair, gray: np.ndarray, idx: np.ndarray,
                       old: np.ndarray, v_old: np.ndarray, v_new: np.ndarray, v_visible: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
         """Hidden points idx at old (n, 2), given the visible points' move v_old -> v_new (k, 2)
@@ -427,7 +476,7 @@ class S3Session(OnlineSession):
         there unless found (re-finding on every frame, no anchor needed); without support
         nearby it is chained by its coarse match (and re-found from its anchor, if any)."""
         guess = self._carried(v_old, v_new, v_visible, old) if self.opt.support else None
-        new, ok, prob = self._match(*pair, self.prev_gray, gray, old, idx, guess=guess)
+        new, ok, prob = self._match(pair, self.prev_gray, gray, old, idx, guess=guess)
         visible = self._hysteresis(ok, prob, np.zeros(len(idx), bool))
         self._move_references(idx, visible)
         if guess is not None:
@@ -506,15 +555,14 @@ class S3Session(OnlineSession):
         return sorted({int(a) for a in self.anchor_t
                        if 0 <= a < self.t - 1 and (self.t - a) % self.opt.refind_every == 0})
 
-    def _refind(self, a: int, cur: torch.Tensor, gray: np.ndarray) -> None:
+    def _refind(self, a: int, cur: Encoding, gray: np.ndarray) -> None:
         """Re-finding: the hidden points of anchor frame a, matched from it directly to this
         frame, become visible there (and chain on from it) where the match passes the cycle
         check and `refind_threshold`."""
         hid = np.flatnonzero(self.anchor_t == a)
         enc, a_gray = self.anchors[a]
-        with self.timer("rollback transformer"):
-            g_a, g_c = self.tk.model.pair(enc, cur)
-        a_new, a_ok, a_prob = self._match(g_a, g_c, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
+        pair = LazyPair(self.tk.model, enc, cur, self.timer, "rollback transformer")
+        a_new, a_ok, a_prob = self._match(pair, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
         sure = a_ok & (a_prob >= self.opt.refind_threshold)
         self.xy[hid[sure]], self.visible[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], True, -1
         self._move_references(hid, sure)
