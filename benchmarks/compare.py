@@ -8,8 +8,8 @@ Generates the evaluation set if it is not there yet (`s3tracker make-data data/e
 used for training), runs `s3tracker evaluate` for each tracker, prints a Markdown table
 (STIR delta_avg and EPE, TAP-Vid delta_avg, AJ and OA, ms/frame median and P95), and
 draws STIR accuracy against threshold to docs/stir_accuracy.png. `--ablation` runs the
-rows of `ABLATION` instead (s3 with one part switched: milestone reference, neighbour
-support, references, fine stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame
+rows of `ABLATION` instead (s3 with one part switched: the guess, milestone reference,
+neighbour support, references, fine stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame
 for each.
 """
 
@@ -28,7 +28,8 @@ from s3tracker.eval.metrics import STIR_THRESHOLDS
 
 
 ABLATION: list[tuple[str, str, dict]] = [
-    ("s3 (default: both references, neighbour support, fine on, refinement off)", "s3", {}),
+    ("s3 (default: velocity guess, both references, neighbour support, fine on, refinement off)", "s3", {}),
+    ("coarse guess instead of the neighbours' velocity", "s3", {"guess": "coarse"}),
     ("a milestone reference every 8 frames", "s3", {"milestone_every": 8}),
     ("no neighbour support", "s3", {"support": False}),
     ("support without the slip check", "s3", {"slip_threshold": 0.0}),
@@ -36,7 +37,6 @@ ABLATION: list[tuple[str, str, dict]] = [
     ("direct only", "s3", {"references": "direct"}),
     ("fine stage off", "s3", {"fine": False}),
     ("refinement on (s3-lk)", "s3", {"refine": True}),
-    ("fine off, refinement on (the previous s3)", "s3", {"fine": False, "refine": True}),
 ]
 
 
