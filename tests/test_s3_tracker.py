@@ -155,11 +155,13 @@ def test_milestone_reference_moves_only_every_k_frames():
     assert session.cref.xy[0, 0] > session.mref.xy[0, 0] + 1.0      # frame 9's reference, frame 8's milestone
 
 
-@pytest.mark.parametrize("guess, encodes", [("velocity", 0), ("coarse", 8)])
-def test_the_velocity_guess_needs_no_coarse_encoding(guess, encodes, monkeypatch):
+@pytest.mark.parametrize("options, encodes", [({"guess": "velocity"}, 0), ({"guess": "coarse"}, 8),
+                                              ({"guess": "velocity", "fine": False}, 8)])
+def test_the_velocity_guess_needs_no_coarse_encoding(options, encodes, monkeypatch):
     """Points that all have neighbours are guessed from their neighbours' last motion, so the
-    coarse network never runs; the coarse guess encodes every frame."""
-    tracker = _trained(guess=guess, visibility=False)
+    coarse network never runs; the coarse guess, and any guess without the fine stage (the
+    coarse match is then the motion), encode every frame."""
+    tracker = _trained(visibility=False, **options)
     calls = []
     real = tracker.model.encode
     monkeypatch.setattr(tracker.model, "encode", lambda x: calls.append(1) or real(x))
@@ -167,7 +169,8 @@ def test_the_velocity_guess_needs_no_coarse_encoding(guess, encodes, monkeypatch
     q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1).astype(np.float64)
     tracks, visible = tracker.track(shifting(8, step=2.0), q)
     assert len(calls) == encodes
-    np.testing.assert_allclose(tracks[-1], q[:, 1:] + [14.0, 0.0], atol=1.5)
+    if tracker.fine is not None:
+        np.testing.assert_allclose(tracks[-1], q[:, 1:] + [14.0, 0.0], atol=1.5)
     assert visible.all()
 
 

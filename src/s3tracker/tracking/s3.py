@@ -451,8 +451,8 @@ class S3Session(OnlineSession):
         chained reference stays where it was."""
         guess = None
         if self.opt.support:
-            if self.opt.guess == "velocity":
-                moved = old + self.velocity[idx]
+            if self.opt.guess == "velocity" and self.tk.fine is not None:     # without it, the coarse
+                moved = old + self.velocity[idx]                             # matches are the motion
             else:
                 with self.timer("matching"):
                     moved = old + self._flow(*pair(), old)
