@@ -28,8 +28,8 @@ from s3tracker.eval.metrics import STIR_THRESHOLDS
 
 
 ABLATION: list[tuple[str, str, dict]] = [
-    ("s3 (default: velocity guess, both references, neighbour support, fine on, refinement off)", "s3", {}),
-    ("coarse guess instead of the neighbours' velocity", "s3", {"guess": "coarse"}),
+    ("s3 (default: both references, neighbour support, fine on, refinement off)", "s3", {}),
+    ("the neighbours' velocity as the guess", "s3", {"guess": "velocity"}),
     ("a milestone reference every 8 frames", "s3", {"milestone_every": 8}),
     ("no neighbour support", "s3", {"support": False}),
     ("support without the slip check", "s3", {"slip_threshold": 0.0}),
@@ -37,6 +37,7 @@ ABLATION: list[tuple[str, str, dict]] = [
     ("direct only", "s3", {"references": "direct"}),
     ("fine stage off", "s3", {"fine": False}),
     ("refinement on (s3-lk)", "s3", {"refine": True}),
+    ("fine off, refinement on (the previous s3)", "s3", {"fine": False, "refine": True}),
 ]
 
 

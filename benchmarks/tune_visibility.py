@@ -13,7 +13,7 @@ rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alo
 rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
 fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
 frames), and refinement on/off.
-`--sweep support`: neighbour support off, the coarse guess, the slip check off or at 2
+`--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma.
 """
 
@@ -66,7 +66,7 @@ FINE_SETTINGS: list[tuple[str, str, dict]] = [
 SUPPORT_SETTINGS: list[tuple[str, str, dict]] = [
     ("s3 (defaults)", "s3", {}),
     ("no neighbour support", "s3", {"support": False}),
-    ("coarse guess", "s3", {"guess": "coarse"}),
+    ("velocity guess", "s3", {"guess": "velocity"}),
     ("no slip check", "s3", {"slip_threshold": 0.0}),
     ("slip 2 samples", "s3", {"slip_threshold": 2.0}),
     ("sigma 0.1", "s3", {"support_sigma": 0.1}),

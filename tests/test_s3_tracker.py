@@ -158,9 +158,10 @@ def test_milestone_reference_moves_only_every_k_frames():
 @pytest.mark.parametrize("options, encodes", [({"guess": "velocity"}, 0), ({"guess": "coarse"}, 8),
                                               ({"guess": "velocity", "fine": False}, 8)])
 def test_the_velocity_guess_needs_no_coarse_encoding(options, encodes, monkeypatch):
-    """Points that all have neighbours are guessed from their neighbours' last motion, so the
-    coarse network never runs; the coarse guess, and any guess without the fine stage (the
-    coarse match is then the motion), encode every frame."""
+    """With the velocity guess, points that all have neighbours are guessed from their
+    neighbours' last motion, so the coarse network never runs; the coarse guess (the
+    default), and any guess without the fine stage (the coarse match is then the motion),
+    encode every frame."""
     tracker = _trained(visibility=False, **options)
     calls = []
     real = tracker.model.encode

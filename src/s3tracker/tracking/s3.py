@@ -1,9 +1,9 @@
 """Tracker `s3`: the S3-Tracker network behind the tracker interface, streaming.
 
-Every frame is resized to the model's working size and encoded once (CNN + positions).
-Each new frame forms a pair with the previous one, and a point moves by the random-walk
-flow at its position (`model.matching.flow_at`): the coarse match, used where a point has
-no neighbours to guess from (3 below). Then, per point:
+Every frame is resized to the model's working size and encoded (CNN + positions) when a
+point needs it. Each new frame forms a pair with the previous one, and each point moves by
+the random-walk flow at its position (`model.matching.flow_at`): the coarse match. Then,
+per point:
 
 1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
    coarse match, learned local features of the full-resolution frame (2 px per sample at
@@ -33,11 +33,11 @@ no neighbours to guess from (3 below). Then, per point:
    points tracked together support each other. A visible point's fine search is centred
    where the weighted median of its neighbours' motion carries it (weights
    exp(-d^2 / 2 sigma^2), sigma = `support_sigma` (0.2) x the frame width): with `guess`
-   "velocity" (the default) their moves on the previous frame, with "coarse" their coarse
-   matches on this one (the validation clips chose the velocity, and it spares the coarse
-   network on frames where every point has neighbours: `Encoding` and `LazyPair` compute
-   it only when a point needs it). A median ignores the few points an instrument drags
-   along; a point whose fine
+   "coarse" (the default) their coarse matches on this frame; with "velocity" their moves
+   on the previous frame, which spares the coarse network on frames where every point
+   has neighbours (`Encoding` and `LazyPair` compute it only when a point needs it) but
+   loses fast real motion that changes direction (`docs/fine_stage.md`). A median ignores
+   the few points an instrument drags along; a point whose fine
    match leaves the motion of its neighbours by more than `slip_threshold` (3) samples has
    slipped onto a look-alike and is put where they carry it. A hidden point is carried by
    its visible neighbours and searched for there on every frame (both references, the same
@@ -147,7 +147,7 @@ class S3Options:
     support_sigma: float = 0.2
     slip_threshold: float = 3.0
     milestone_every: int = 0
-    guess: str = "velocity"
+    guess: str = "coarse"
 
     def __post_init__(self):
         if self.refind_every < 1 or self.max_anchors < 0 or self.milestone_every < 0:
