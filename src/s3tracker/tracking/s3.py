@@ -84,7 +84,7 @@ DEFAULT_CHECKPOINT = "s3_small.safetensors"
 DEFAULT_VISIBILITY = "visibility.safetensors"
 DEFAULT_FINE = "fine.safetensors"
 REFERENCES = ("both", "direct", "chain")
-GUESSES = ("velocity", "coarse")
+GUESSES = ("coarse", "velocity")
 
 
 def _packaged(name: str) -> Path:
@@ -123,8 +123,8 @@ class S3Options:
     classifier_threshold (a visible point is lost below it), refind_threshold (a hidden point
     is visible again at it). Neighbour support: support, support_sigma (x frame width),
     slip_threshold (fine samples; 0: no slip check), guess (where a visible point's fine
-    search is centred: "velocity", its neighbours' motion on the previous frame, or
-    "coarse", their coarse matches on this one). Rollback (points without support):
+    search is centred: "coarse", its neighbours' coarse matches on this frame, or
+    "velocity", their moves on the previous one). Rollback (points without support):
     refind_every (frames between re-finding tries per anchor, >= 1), max_anchors (anchor
     frames kept, >= 0)."""
 
