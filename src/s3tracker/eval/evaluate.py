@@ -56,6 +56,12 @@ def _clean(obj):
     return obj
 
 
+def _after_warmup(latency_ms: np.ndarray) -> np.ndarray:
+    """A clip's per-frame latencies without its first WARMUP_FRAMES (all of them when the
+    clip is no longer than that)."""
+    return latency_ms[WARMUP_FRAMES:] if len(latency_ms) > WARMUP_FRAMES else latency_ms
+
+
 def positions_path(json_path: str | Path) -> Path:
     """The positions file written beside OUT.json: OUT_positions.json."""
     p = Path(json_path)
@@ -113,8 +119,7 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
             t = min(len(result.tracks), len(gt["tracks"]))
             tapvid.append(tapvid_metrics(gt["queries"], gt["tracks"][:t], gt["visible"][:t],
                                          result.tracks[:t, n:], result.visible[:t, n:], video.width, video.height))
-        latencies.append(result.latency_ms[WARMUP_FRAMES:] if len(result.latency_ms) > WARMUP_FRAMES
-                         else result.latency_ms)
+        latencies.append(_after_warmup(result.latency_ms))
     summary = {
         "tracker": tracker_name,
         "dataset": str(dataset),
@@ -171,8 +176,7 @@ def evaluate_surgt(cases: list[Path], tracker_name: str, json_path: str | Path, 
             stereo_ms.append(result.stereo_ms)
         e2s.append(e2)
         widths.append(src.width)
-        latencies.append(result.latency_ms[WARMUP_FRAMES:] if len(result.latency_ms) > WARMUP_FRAMES
-                         else result.latency_ms)
+        latencies.append(_after_warmup(result.latency_ms))
         per_case[str(case_dir)] = surgt_summary([e2], None if stage is None else [e3], [src.width])
     summary = {"tracker": tracker_name, "dataset": str(dataset if dataset is not None else cases[0].parent),
                "protocol": "surgt", "n_cases": len(cases),
