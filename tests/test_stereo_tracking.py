@@ -96,3 +96,21 @@ def test_surface_outliers_on_a_plane():
     np.testing.assert_allclose(pred[3], d[3] - 45.0, atol=1e-6)
     few, p = surface_outliers(xy[:4], d[:4], tol=8.0)
     assert not few.any() and np.isnan(p).all()
+
+
+def test_exact_truth_ceiling_scores_the_true_end_points(clip):
+    from dataclasses import replace
+
+    from conftest import load_benchmark
+    from s3tracker.data.stir import find_stir_clips
+
+    stereo = load_benchmark("stereo")
+    stir_clip, = find_stir_clips(clip.parent.parent.parent)
+    rect = read_stir_calibration(clip.parent.parent / "calib.json").rectification(320, 256)
+    d = stereo.exact_truth_distances(stir_clip, rect)
+    gt = stir_clip.dense_gt
+    seen = gt["visible"][-1] & gt["visible_right"][-1]
+    assert d.shape == (6,) and np.isfinite(d).all() and seen.any()
+    assert np.median(d[seen]) < 2.0                                       # mm: only the blobs' rounding
+    moved = replace(stir_clip, start_points=stir_clip.start_points + 1.0)
+    assert stereo.exact_truth_distances(moved, rect) is None              # not the start points: no ceiling
