@@ -59,8 +59,10 @@ def table(results: list[dict]) -> str:
         rows.append(f"| {r['tracker']} | {fmt(s['delta_avg'])} | {fmt(s['epe'], '{:.2f}')} | {fmt(t.get('delta_avg'))} "
                     f"| {fmt(t.get('average_jaccard'))} | {fmt(t.get('occlusion_accuracy'))} "
                     f"| {fmt(lat['median'], '{:.1f}')} | {fmt(lat['p95'], '{:.1f}')} |")
-    c = results[0]["stir_control"]
+    c, e = results[0]["stir_control"], results[0].get("stir_exact_truth")
     rows.append(f"| *control (start points)* | {c['delta_avg']:.3f} | {c['epe']:.2f} | | | | | |")
+    if e is not None:
+        rows.append(f"| *exact truth (the ceiling)* | {e['delta_avg']:.3f} | {e['epe']:.2f} | | | | | |")
     return "\n".join(rows)
 
 

@@ -46,7 +46,7 @@ from s3tracker.data.synthetic import make_dataset
 from s3tracker.data.video import open_video
 from s3tracker.eval.evaluate import evaluate
 from s3tracker.eval.metrics import stir_clip_distances, stir_summary
-from s3tracker.eval.stir3d import STIR3D_THRESHOLDS, Stereo3D, nearest_distances_3d, segment_points_3d
+from s3tracker.eval.stir3d import Stereo3D
 from s3tracker.tracking import make_tracker
 from s3tracker.tracking.base import Tracker
 from s3tracker.tracking.stereo import make_disparity, stereo_pairs
@@ -100,22 +100,6 @@ def disparity_alone(clip, stage, tracker_pairs) -> np.ndarray:
         found = stage(left, right, xy.astype(np.float32), both)
         errs.append((found - true)[both])
     return np.concatenate(errs)
-
-
-def exact_truth_distances(clip, rect) -> np.ndarray | None:
-    """The STIR 3-D distances (N,) mm of a perfect tracker: every start point put at its exact
-    3-D end position (the dense ground truth's last frame), scored like any tracker against
-    the end points triangulated from the segmentations. Its delta_avg is the ceiling of the
-    protocol on this set: points hidden at the end score against another tattoo. None where
-    the dense ground truth's points are not the clip's start points (in any order)."""
-    gt = clip.dense_gt
-    if gt is None or "points_3d" not in gt:
-        return None
-    q, s = (np.asarray(a, np.float64) for a in (gt["queries"][:, 1:], clip.start_points))
-    if q.shape != s.shape or not np.array_equal(q[np.lexsort(q.T)], s[np.lexsort(s.T)]):
-        return None
-    end = segment_points_3d(clip.seq_dir, clip.right_seq_dir, rect, start=False)
-    return nearest_distances_3d(gt["points_3d"][-1], end)
 
 
 def figures(folder: Path, clip, results: dict, n: int) -> None:
@@ -191,7 +175,7 @@ def main() -> int:
     evals = {s: Stereo3D(tracker, s) for s in STAGES}
     alone = {s: make_disparity(s, tracker) for s in STAGES}
     errs: dict[str, list[np.ndarray]] = {s: [] for s in STAGES}
-    d2, ceiling = [], []
+    d2 = []
     t0 = time.time()
     for i, clip in enumerate(clips):
         video = open_video(clip.video)
@@ -207,9 +191,6 @@ def main() -> int:
             ev.score(clip, first[s], len(start))
             errs[s].append(disparity_alone(clip, alone[s], stereo_pairs(open_video(clip.video),
                                                                          open_video(clip.right_video))[0]))
-        exact = exact_truth_distances(clip, evals["s3"].rectification(clip, video.width, video.height))
-        if exact is not None:
-            ceiling.append(exact)
         if i == 0 and args.figures:
             figures(Path(args.figures), clip, first, len(start))
         print(f"clip {i + 1}/{len(clips)} done ({time.time() - t0:.0f} s)", file=sys.stderr)
@@ -234,9 +215,8 @@ def main() -> int:
               f"{r['stereo_ms']['median']:.0f} |")
     c = out["stages"]["s3"]["stir3d_control"]
     print(f"| *control (start points)* | {c['delta_avg']:.3f} | {c['epe']:.2f} | | | | |")
-    if len(ceiling) == len(clips):
-        out["stir3d_exact_truth"] = stir_summary(ceiling, thresholds=STIR3D_THRESHOLDS)
-        e = out["stir3d_exact_truth"]
+    e = out["stages"]["s3"]["stir3d_exact_truth"]
+    if e is not None:
         print(f"| *exact 3-D truth (the ceiling)* | {e['delta_avg']:.3f} | {e['epe']:.2f} | | | | |")
     print("\nDisparity stage alone, at the ground-truth left positions of points visible in both views:\n")
     print("| disparity | median abs error (px) | within 0.5 px | over 2 px | valid |")

@@ -98,19 +98,23 @@ def test_surface_outliers_on_a_plane():
     assert not few.any() and np.isnan(p).all()
 
 
-def test_exact_truth_ceiling_scores_the_true_end_points(clip):
+
+def test_exact_truth_ceiling_scores_the_true_end_points(clip, tmp_path):
+    import json
     from dataclasses import replace
 
-    from conftest import load_benchmark
     from s3tracker.data.stir import find_stir_clips
 
-    stereo = load_benchmark("stereo")
     stir_clip, = find_stir_clips(clip.parent.parent.parent)
-    rect = read_stir_calibration(clip.parent.parent / "calib.json").rectification(320, 256)
-    d = stereo.exact_truth_distances(stir_clip, rect)
+    assert stir_clip.dense_gt_tracks_start_points()
+    assert not replace(stir_clip, start_points=stir_clip.start_points + 1.0).dense_gt_tracks_start_points()
+    out = tmp_path / "e.json"
+    assert main(["evaluate", str(clip.parent.parent), "--tracker", "zero", "--3d", "--disparity", "sgbm",
+                 "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
     gt = stir_clip.dense_gt
-    seen = gt["visible"][-1] & gt["visible_right"][-1]
-    assert d.shape == (6,) and np.isfinite(d).all() and seen.any()
-    assert np.median(d[seen]) < 2.0                                       # mm: only the blobs' rounding
-    moved = replace(stir_clip, start_points=stir_clip.start_points + 1.0)
-    assert stereo.exact_truth_distances(moved, rect) is None              # not the start points: no ceiling
+    seen = (gt["visible"][-1] & gt["visible_right"][-1]).mean()      # the share a perfect tracker can score
+    e, e3, c = r["stir_exact_truth"], r["stir3d_exact_truth"], r["stir_control"]
+    assert e["n_points"] == e3["n_points"] == len(stir_clip.start_points)
+    assert e["delta_avg"] >= max(seen, c["delta_avg"]) and e["epe"] < min(c["epe"], 4 * 0.5 ** 0.5)  # blob rounding,
+    assert e3["delta_avg"] >= seen and e3["epe"] < 2.0                                               # x4 to 1280 px

@@ -74,6 +74,14 @@ class StirClip:
     end_ir: Path | None = None
     right_seq_dir: Path | None = field(default=None, repr=False)
 
+    def dense_gt_tracks_start_points(self) -> bool:
+        """Whether the dense ground truth's queries are the start points (in any order), as in
+        generated clips: its last frame is then where a perfect tracker puts them."""
+        if self.dense_gt is None or "queries" not in self.dense_gt:
+            return False
+        q, s = (np.asarray(a, np.float64) for a in (self.dense_gt["queries"][:, 1:], self.start_points))
+        return q.shape == s.shape and np.array_equal(q[np.lexsort(q.T)], s[np.lexsort(s.T)])
+
 
 def mask_centres(png: str | os.PathLike) -> np.ndarray:
     """Blob centres of a segmentation mask -> (N, 2) float64 x, y pixels (N may be 0).

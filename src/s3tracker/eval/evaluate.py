@@ -7,6 +7,8 @@ the dense ground truth's queries are tracked together. Output JSON:
     {"tracker": name, "n_clips": C,
      "stir": {"delta_avg", "acc": {"4", ...}, "epe", "n_points", ...},
      "stir_control": {... the zero-motion control, scored the same way ...},
+     "stir_exact_truth": {... a perfect tracker: the dense ground truth's last frame, where
+                          its queries are the start points (generated clips); else null ...},
      "tapvid": {"average_jaccard", "occlusion_accuracy", "delta_avg", ...} (or null),
      "latency_ms": {"median", "p95", "mean", "fps", "n_frames"},
      "positions": "<the STIRMetrics positions file>"}
@@ -15,7 +17,7 @@ NaN (a metric with nothing to average) is written as null.
 
 With `three_d` (`evaluate --3d`) each clip is tracked in stereo (`s3tracker.tracking.stereo`,
 disparity stage `disparity`) and the JSON adds the STIR 3-D protocol (`s3tracker.eval.stir3d`):
-"stir3d" and "stir3d_control" (acc at 2-32 mm, delta_avg, epe in mm), "dense3d" (depth error
+"stir3d", "stir3d_control" and "stir3d_exact_truth" (acc at 2-32 mm, delta_avg, epe in mm), "dense3d" (depth error
 and 3-D EPE, mm, against `points_3d` where the clip has it), "stereo_ms", and "positions3d",
 STIRMetrics' 3-D positions file OUT_positions3d.json.
 
@@ -96,7 +98,7 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
         stereo = Stereo3D(tracker, disparity, (tracker_options or {}).get("device", "cpu"))
     for out in (json_path, positions_path(json_path)) + ((positions3d_path(json_path),) if three_d else ()):
         check_writable(out)           # fail before the long work if an output cannot be written
-    distances, control, tapvid, latencies, positions = [], [], [], [], {}
+    distances, control, exact, tapvid, latencies, positions = [], [], [], [], [], {}
     for clip in tqdm(clips, desc=f"evaluate[{tracker_name}]", unit="clip", disable=not progress):
         video = open_video(clip.video)
         start = np.concatenate([np.zeros((len(clip.start_points), 1)), clip.start_points], axis=1)
@@ -113,6 +115,8 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
         pred_end = result.tracks[-1, :n]
         distances.append(stir_clip_distances(pred_end, clip.end_points, width=video.width))
         control.append(stir_control_distances(clip.start_points, clip.end_points, width=video.width))
+        if clip.dense_gt_tracks_start_points():
+            exact.append(stir_clip_distances(clip.dense_gt["tracks"][-1], clip.end_points, width=video.width))
         positions[str(clip.seq_dir)] = pred_end
         if clip.dense_gt is not None:
             gt = clip.dense_gt
@@ -126,6 +130,7 @@ def evaluate(dataset: str | Path, tracker_name: str, json_path: str | Path, trac
         "n_clips": len(clips),
         "stir": stir_summary(distances),
         "stir_control": stir_summary(control),
+        "stir_exact_truth": stir_summary(exact) if len(exact) == len(clips) else None,
         "tapvid": mean_metrics(tapvid) if tapvid else None,
         "latency_ms": latency_summary(np.concatenate(latencies), warmup=0),
         "positions": str(positions_path(json_path)),

@@ -14,7 +14,9 @@ point is taken on the left point's row. Left blobs without a candidate are dropp
 Scoring. Each predicted end point (mm, left camera frame) is scored by its distance to the
 nearest ground-truth end point; distances are pooled over clips: accuracy at 2, 4, 8, 16,
 32 mm (d <= tau), their mean delta_avg, and the EPE (each clip's mean distance, averaged
-over clips). The zero-motion control scores the 3-D start points the same way.
+over clips). The zero-motion control scores the 3-D start points the same way; on
+generated clips, so does a perfect tracker (the exact 3-D end positions of the start points):
+the protocol's ceiling, below 1 where points are hidden at the end.
 """
 
 from __future__ import annotations
@@ -156,6 +158,7 @@ class Stereo3D:
         self.stage = make_disparity(disparity, tracker, device)
         self.distances: list[np.ndarray] = []
         self.control: list[np.ndarray] = []
+        self.exact: list[np.ndarray] = []
         self.positions: dict[str, np.ndarray] = {}
         self.depth_err: list[np.ndarray] = []
         self.err3d: list[np.ndarray] = []
@@ -202,6 +205,8 @@ class Stereo3D:
         end = segment_points_3d(clip.seq_dir, right_seq, rect, start=False)
         self.distances.append(nearest_distances_3d(pred[ok], end))
         self.control.append(nearest_distances_3d(start, end))
+        if clip.dense_gt_tracks_start_points() and "points_3d" in clip.dense_gt:
+            self.exact.append(nearest_distances_3d(clip.dense_gt["points_3d"][-1], end))
         self.positions[str(clip.seq_dir)] = pred
         self.stereo_ms.append(result.stereo_ms)
         gt = clip.dense_gt
@@ -220,6 +225,8 @@ class Stereo3D:
         out = {"disparity": self.disparity,
                "stir3d": stir_summary(self.distances, thresholds=STIR3D_THRESHOLDS),
                "stir3d_control": stir_summary(self.control, thresholds=STIR3D_THRESHOLDS),
+               "stir3d_exact_truth": (stir_summary(self.exact, thresholds=STIR3D_THRESHOLDS)
+                                      if self.exact and len(self.exact) == len(self.control) else None),
                "stir3d_fallbacks": self.fallbacks, "stir3d_unscored": self.unscored,
                "positions3d": positions_file,
                "stereo_ms": latency_summary(np.concatenate(self.stereo_ms), warmup=0) if self.stereo_ms else None}
