@@ -454,8 +454,9 @@ class S3Session(OnlineSession):
             if self.opt.guess == "velocity" and self.tk.fine is not None:     # without it, the coarse
                 moved = old + self.velocity[idx]                             # matches are the motion
             else:
+                g0, g1 = pair()                                              # timed as its own sections
                 with self.timer("matching"):
-                    moved = old + self._flow(*pair(), old)
+                    moved = old + self._flow(g0, g1, old)
             guess = self._carried(old, moved, np.ones(len(idx), bool), old)
         new, ok, prob = self._match(pair, self.prev_gray, gray, old, idx, guess=guess)
         visible = self._hysteresis(ok, prob, np.ones(len(idx), bool))
