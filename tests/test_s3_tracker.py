@@ -247,12 +247,17 @@ def test_neighbours_carry_occluded_points_and_they_are_found_again():
     frames = shifting(16, step=step, occlude=box)
     xs, ys = np.meshgrid([20, 40, 70, 85, 115, 125], [40, 64, 90])
     q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1).astype(np.float64)
-    truth = q[:, 1:] + np.array([step * 15, 0])
+    moving = q[None, :, 1:] + np.arange(len(frames))[:, None, None] * np.array([step, 0])    # (T, N, 2) truth
     under = (q[:, 1] >= 70) & (q[:, 1] <= 85)                    # passes under the instrument
     tracks, visible = make_tracker("s3").track(frames, q)
     assert (~visible[5:9][:, under]).any(axis=0).all()            # each is judged hidden for a while
     assert visible[-1, under].all()                               # and visible again after it
-    err = np.linalg.norm(tracks[-1] - truth, axis=1)
+    err = np.linalg.norm(tracks[-1] - moving[-1], axis=1)
     assert err.max() < 3.0, err
+
+    def during(tr):                                               # error px of the hidden points, frames 5-9
+        return np.linalg.norm(tr[5:10] - moving[5:10], axis=-1)[:, under]
+
+    assert during(tracks).max() < 3.0                             # carried with the tissue while hidden
     alone, _ = make_tracker("s3", support=False).track(frames, q)
-    assert np.linalg.norm(alone[-1] - truth, axis=1)[under].mean() > err[under].mean()
+    assert during(alone).mean() > 3 * during(tracks).mean()       # without support they are not
