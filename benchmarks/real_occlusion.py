@@ -428,10 +428,11 @@ def score(seq: OcclusionSequence, tracks: np.ndarray, visible: np.ndarray, laten
             "tapvid": m, "latency_ms": latency_summary(lat, warmup=LATENCY_WARMUP if len(lat) > LATENCY_WARMUP else 0)}
 
 
-def evaluate(seq: OcclusionSequence, trackers: Sequence[str], device: str = "cpu", progress: bool = True) -> list[dict]:
+def evaluate(seq: OcclusionSequence, trackers: Sequence[str], device: str = "cpu", progress: bool = True,
+             fine_checkpoint: str | None = None) -> list[dict]:
     results = []
     for name in trackers:
-        tracker = rt.build_tracker(name, device)
+        tracker = rt.build_tracker(name, device=device, fine_checkpoint=fine_checkpoint)
         res = tracker.track(seq.frames, seq.queries, progress=progress)
         results.append({"tracker": name, **score(seq, res.tracks, res.visible, res.latency_ms)})
     return results
@@ -508,6 +509,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--shadow", action=argparse.BooleanOptionalAction, default=True, help="instrument shadows on tissue")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="passed to trackers that take a device")
+    p.add_argument("--fine-checkpoint", help="fine-stage weights for the s3 trackers (default: the packaged ones)")
     p.add_argument("--threads", type=int, default=1, help="CPU threads for torch and OpenCV (0: their defaults)")
     p.add_argument("--out", default="outputs/real_occlusion")
     p.add_argument("--png", default="docs/real_occlusion_frame.png", help="overlay of one frame ('' to skip)")
@@ -521,7 +523,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         seq = load_sequence(Path(args.data), args.clip, args.frames, args.static, args.frame, seed=args.seed,
                             points=args.points, instruments=args.instruments, flicker=args.flicker,
                             noise=args.noise, shadow=args.shadow)
-        results = evaluate(seq, trackers, device=args.device)
+        results = evaluate(seq, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint)
     except InputError as exc:
         print(f"real_occlusion: error: {exc}", file=sys.stderr)
         return 2

@@ -349,23 +349,24 @@ def score(distances: list[np.ndarray], hidden: list[tuple[int, int]], latencies:
     return out
 
 
-def build_tracker(name: str, device: str = "cpu"):
-    """make_tracker(name), passing `device` to trackers whose constructor takes one."""
-    if device == "cpu":
-        return make_tracker(name)
+def build_tracker(name: str, **options):
+    """make_tracker(name) with those of `options` (e.g. device, fine_checkpoint; None: the
+    tracker's default) that its constructor takes."""
+    given = {k: v for k, v in options.items() if v is not None}
     factory = TRACKERS.get(name)
     target = factory.resolve() if isinstance(factory, LazyFactory) else factory
-    takes = target is not None and "device" in inspect.signature(target).parameters
-    return make_tracker(name, device=device) if takes else make_tracker(name)
+    takes = inspect.signature(target).parameters if target is not None else {}
+    return make_tracker(name, **{k: v for k, v in given.items() if k in takes})
 
 
 def evaluate_clips(clips: Sequence[Clip], trackers: Sequence[str], device: str = "cpu",
-                   progress: bool = True) -> list[dict]:
-    """Run every tracker on every clip -> one result dict per tracker (pooled + per clip)."""
+                   progress: bool = True, fine_checkpoint: str | None = None) -> list[dict]:
+    """Run every tracker on every clip -> one result dict per tracker (pooled + per clip);
+    `device` and `fine_checkpoint` go to the trackers that take them (`build_tracker`)."""
     results = []
     bar = tqdm(total=len(clips) * len(trackers), desc="roundtrip", unit="run", disable=not progress)
     for name in trackers:
-        tracker = build_tracker(name, device)
+        tracker = build_tracker(name, device=device, fine_checkpoint=fine_checkpoint)
         dists, hidden, lats, per_clip = [], [], [], {}
         for clip in clips:
             bar.set_postfix_str(f"{name} on {clip.name}")
@@ -481,6 +482,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--points", type=int, default=64, help="at most this many queries per clip")
     p.add_argument("--seed", type=int, default=0, help="draws the warps' signs, direction and phases")
     p.add_argument("--device", default="cpu", help="passed to trackers that take a device")
+    p.add_argument("--fine-checkpoint", help="fine-stage weights for the s3 trackers (default: the packaged ones)")
     p.add_argument("--threads", type=int, default=1, help="CPU threads for torch and OpenCV (0: their defaults)")
     p.add_argument("--out", default="outputs/roundtrip")
     p.add_argument("--plot", default="docs/roundtrip_accuracy.png")
@@ -495,7 +497,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise InputError(f"clip(s) not found: {', '.join(missing)}")
         trackers, machine = prepare(args.trackers, args.threads, args.device)
         clips = load_clips(Path(args.data), args.clips, args.max_frames, args.seed, args.points)
-        results = evaluate_clips(clips, trackers, device=args.device)
+        results = evaluate_clips(clips, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint)
     except InputError as exc:
         print(f"roundtrip: error: {exc}", file=sys.stderr)
         return 2

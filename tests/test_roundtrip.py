@@ -105,3 +105,12 @@ def test_main_on_a_real_clip(shared_data: Path, tmp_path: Path):
     assert report["clips"]["surgt_left"]["size"] == "1280x1024" and report["clips"]["surgt_left"]["steps"] == 5
     zero = report["results"][0]
     assert zero["tracker"] == "zero" and zero["n_points"] == 16 and zero["acc"]["2"] < 0.5
+
+
+def test_fine_checkpoint_reaches_the_s3_trackers_only(tmp_path: Path):
+    from s3tracker.errors import InputError
+
+    missing = str(tmp_path / "missing.safetensors")
+    assert rt.build_tracker("lk", device="cpu", fine_checkpoint=missing).name == "lk"     # not taken: ignored
+    with pytest.raises(InputError, match="missing.safetensors"):
+        rt.build_tracker("s3", device="cpu", fine_checkpoint=missing)
