@@ -17,9 +17,9 @@ NaN (a metric with nothing to average) is written as null.
 
 With `three_d` (`evaluate --3d`) each clip is tracked in stereo (`s3tracker.tracking.stereo`,
 disparity stage `disparity`) and the JSON adds the STIR 3-D protocol (`s3tracker.eval.stir3d`):
-"stir3d", "stir3d_control" and "stir3d_exact_truth" (acc at 2-32 mm, delta_avg, epe in mm), "dense3d" (depth error
-and 3-D EPE, mm, against `points_3d` where the clip has it), "stereo_ms", and "positions3d",
-STIRMetrics' 3-D positions file OUT_positions3d.json.
+"stir3d", "stir3d_control" and "stir3d_exact_truth" (acc at 2-32 mm, delta_avg, epe in mm),
+"dense3d" (depth error and 3-D EPE, mm, against `points_3d` where the clip has it),
+"stereo_ms", and "positions3d", STIRMetrics' 3-D positions file OUT_positions3d.json.
 
 A dataset of SurgT cases (folders with calibration.yaml and gt_rectified_*.yaml) is scored
 by SurgT's ground truth instead (`s3tracker.eval.surgt`): {"tracker", "dataset", "protocol":
