@@ -30,30 +30,30 @@ per point:
       `refind_threshold` (0.97), a hysteresis that keeps the edge of an occluder from
       passing for the point.
 3. Neighbour support (`support`; `docs/fine_stage.md`): tissue moves smoothly, so the
-   points tracked together support each other. A visible point's fine search is centred
-   where the weighted median of its neighbours' motion carries it (weights
-   exp(-d^2 / 2 sigma^2), sigma = `support_sigma` (0.2) x the frame width): with `guess`
-   "coarse" (the default) their coarse matches on this frame; with "velocity" their moves
-   on the previous frame, which spares the coarse network on frames where every point
-   has neighbours (`Encoding` and `LazyPair` compute it only when a point needs it) but
-   loses fast real motion that changes direction (`docs/fine_stage.md`). A median ignores
-   the few points an instrument drags along; a point whose fine
-   match leaves the motion of its neighbours by more than `slip_threshold` (3) samples has
-   slipped onto a look-alike and is put where they carry it. A hidden point is carried by
-   its visible neighbours and searched for there on every frame (both references, the same
-   two checks at `refind_threshold`): it is re-found where it reappears, and its reported
-   position while hidden is where the tissue took it, not where a chained match drifted.
-4. Rollback, for hidden points without support (a lone point, or all its neighbours
-   hidden): it keeps an anchor, its last visible frame (encoding,
-   grey image) and its position there. On later frames it is matched from the anchor
-   directly (anchor -> current frame by the coarse walk, then the fine stage from its
-   query-frame reference, with the same cycle check and classifier), and it is
-   re-found at that match when the match passes both checks; chaining then resumes from
-   the re-found position. While it stays hidden it is also chained (the chained track
-   becomes visible again only at the stricter threshold), and the reported position is
-   that chained track. Re-finding is tried every `refind_every` (2) frames per anchor,
-   which halves its cost (a pair transformer pass per anchor) at no loss on the
-   validation clips; a point is re-found at most one frame late.
+   points tracked together support each other. A point's fine search is centred where the
+   weighted median of its neighbours' motion carries it (weights exp(-d^2 / 2 sigma^2),
+   sigma = `support_sigma` (0.2) x the frame width): with `guess` "coarse" (the default)
+   their coarse matches on this frame; with "velocity" their moves on the previous frame,
+   which spares the coarse network on frames where every point has neighbours (`Encoding`
+   and `LazyPair` compute it only when a point needs it) but loses fast real motion that
+   changes direction (`docs/fine_stage.md`). A median ignores the few points an instrument
+   drags along; a point whose fine match leaves the motion of its neighbours by more than
+   `slip_threshold` (3) samples has slipped onto a look-alike or an occluder and is put
+   where they carry it. A point that leaves the frame is carried by its neighbours and
+   searched for there on every frame; it is matched again once its match lands inside.
+   Visibility does not steer positions: a point judged hidden is matched like a visible one
+   (on every validation set, letting the decision also move hidden points onto their
+   neighbours' motion lost accuracy: `docs/fine_stage.md`).
+4. Rollback, for points judged hidden without support (a lone point, or all its neighbours
+   hidden): an instrument can drag a lone point's chained match along. It keeps an anchor,
+   its last visible frame (encoding, grey image) and its position there. On later frames it
+   is matched from the anchor directly (anchor -> current frame by the coarse walk, then the
+   fine stage from its query-frame reference, with the same cycle check and classifier),
+   and it is re-found at that match when the match passes both checks at
+   `refind_threshold`; chaining then resumes from the re-found position. Until then it is
+   chained, and the reported position is that chained track. Re-finding is tried every
+   `refind_every` (2) frames per anchor, which halves its cost (a pair transformer pass per
+   anchor) at no loss on the validation clips; a point is re-found at most one frame late.
 
 At most `max_anchors` (2) anchor frames are kept (memory and time stay bounded, whatever
 the video's length); when more are needed, the points of the oldest anchor give up
@@ -265,6 +265,7 @@ class S3Session(OnlineSession):
         self.prev: Encoding | None = None              # the previous frame's coarse encoding
         self.velocity = np.zeros((n, 2), np.float32)    # (N, 2) px, each point's last move while visible
         self.prev_gray: np.ndarray | None = None       # (H, W) uint8, for refinement
+        self.tracked = np.zeros(n, bool)                # (N,) on the frame: matched (else carried)
         self.anchor_t = np.full(n, -1, dtype=np.int64)  # (N,) anchor frame of hidden points, -1 = chaining
         self.anchor_xy = np.zeros((n, 2), np.float32)   # (N, 2) position at the anchor frame
         self.anchors: dict[int, tuple[Encoding, np.ndarray]] = {}   # frame -> (encoding, grey)
@@ -392,6 +393,7 @@ class S3Session(OnlineSession):
 
     def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
         self.anchor_t[joining] = -1
+        self.tracked[joining] = True
         self.velocity[joining] = 0.0
         if self.tk.fine is not None:
             at = torch.from_numpy(np.flatnonzero(joining)).to(self.tk.device)
@@ -422,33 +424,37 @@ class S3Session(OnlineSession):
     # ---- the steps of _advance -------------------------------------------------------
     def _chain(self, cur: Encoding, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Chaining: every started point from the previous frame to this one (encoding cur,
-        grey image gray); positions and visibility (by `_hysteresis`) updated in place ->
-        (idx (n,) the points, old (n, 2) their previous positions, was_visible (n,),
-        visible (n,)). Visible points go first, hidden ones after them (`_chain_visible`,
-        `_chain_hidden`)."""
+        grey image gray); positions, `tracked` and visibility (by `_hysteresis`) updated in
+        place -> (idx (n,) the points, old (n, 2) their previous positions, was_visible (n,),
+        visible (n,)). Points on the frame go first (`_chain_tracked`), those that left it
+        after them (`_chain_off_frame`). Visibility does not steer positions: a point judged
+        hidden is matched like any other (`docs/fine_stage.md`)."""
         pair = LazyPair(self.tk.model, self.prev, cur, self.timer, "transformer")
         idx = np.flatnonzero(self.started)
         old = self.xy[idx].copy()
-        was_visible = self.visible[idx]
-        new, visible = old.copy(), np.zeros(len(idx), bool)
-        v, h = np.flatnonzero(was_visible), np.flatnonzero(~was_visible)
+        tracked, was_visible = self.tracked[idx], self.visible[idx]
+        n = len(idx)
+        new, on, ok, prob = old.copy(), np.zeros(n, bool), np.zeros(n, bool), np.ones(n, np.float32)
+        v, h = np.flatnonzero(tracked), np.flatnonzero(~tracked)
         if len(v):
-            new[v], visible[v] = self._chain_visible(pair, gray, idx[v], old[v])
+            new[v], on[v], ok[v], prob[v] = self._chain_tracked(pair, gray, idx[v], old[v])
         if len(h):
-            new[h], visible[h] = self._chain_hidden(pair, gray, idx[h], old[h], old[v], new[v], visible[v])
-        moved = was_visible & visible
+            new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, gray, idx[h], old[h], old[v], new[v], on[v])
+        visible = self._hysteresis(ok & on, prob, was_visible)
+        moved = tracked & on
         self.velocity[idx[moved]] = new[moved] - old[moved]
-        self.xy[idx], self.visible[idx] = new, visible
+        self.xy[idx], self.tracked[idx], self.visible[idx] = new, on, visible
         return idx, old, was_visible, visible
 
-    def _chain_visible(self, pair: LazyPair, gray: np.ndarray, idx: np.ndarray,
-                       old: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Visible points idx at old (n, 2) -> (positions (n, 2), visible (n,)). With `support`,
-        the fine stage searches around where the points' neighbours' coarse matches carry them
-        (a weighted median: an instrument dragging some coarse matches does not drag the rest),
+    def _chain_tracked(self, pair: LazyPair, gray: np.ndarray, idx: np.ndarray, old: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points idx at old (n, 2) on the frame -> (positions (n, 2), still on the frame (n,),
+        consistent (n,), classifier probability (n,); `_match`). With `support`, the fine
+        stage searches around where the points' neighbours' coarse matches carry them (a
+        weighted median: an instrument dragging some coarse matches does not drag the rest),
         and a point whose match leaves its neighbours' motion by more than `slip_threshold`
-        samples has slipped onto a look-alike: it is put where they carry it instead, and its
-        chained reference stays where it was."""
+        samples has slipped onto a look-alike (or an occluder): it is put where they carry
+        it instead, and its chained reference stays where it was."""
         guess = None
         if self.opt.support:
             if self.opt.guess == "velocity" and self.tk.fine is not None:     # without it, the coarse
@@ -459,31 +465,30 @@ class S3Session(OnlineSession):
                     moved = old + self._flow(g0, g1, old)
             guess = self._carried(old, moved, np.ones(len(idx), bool), old)
         new, ok, prob = self._match(pair, self.prev_gray, gray, old, idx, guess=guess)
-        visible = self._hysteresis(ok, prob, np.ones(len(idx), bool))
-        keep = visible
+        on = inside(new, self.width, self.height)
+        keep = on
         if self.opt.support and self.opt.slip_threshold > 0:
-            pred = self._carried(old, new, visible, old, exclude_self=True)
-            slip = visible & (np.linalg.norm(new - pred, axis=1) > self.opt.slip_threshold * self._sample_px())
-            new[slip], keep = pred[slip], visible & ~slip
+            pred = self._carried(old, new, on, old, exclude_self=True)
+            slip = on & (np.linalg.norm(new - pred, axis=1) > self.opt.slip_threshold * self._sample_px())
+            new[slip], keep = pred[slip], on & ~slip
         self._move_references(idx, keep)
-        return new, visible
+        return new, on, ok, prob
 
-    def _chain_hidden(self, pair: LazyPair, gray: np.ndarray, idx: np.ndarray,
-                      old: np.ndarray, v_old: np.ndarray, v_new: np.ndarray, v_visible: np.ndarray
-                      ) -> tuple[np.ndarray, np.ndarray]:
-        """Hidden points idx at old (n, 2), given the visible points' move v_old -> v_new (k, 2)
-        on this frame (v_visible (k,): still visible) -> (positions (n, 2), visible (n,)). With
-        support, each point is searched for where its visible neighbours carry it and stays
-        there unless found (re-finding on every frame, no anchor needed); without support
-        nearby it is chained by its coarse match (and re-found from its anchor, if any)."""
-        guess = self._carried(v_old, v_new, v_visible, old) if self.opt.support else None
+    def _chain_off_frame(self, pair: LazyPair, gray: np.ndarray, idx: np.ndarray, old: np.ndarray,
+                         t_old: np.ndarray, t_new: np.ndarray, t_on: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points idx at old (n, 2) that had left the frame, given the on-frame points' move
+        t_old -> t_new (k, 2) (t_on (k,): still on it) -> as `_chain_tracked`. With support,
+        each is carried by its neighbours and searched for there (the match counts once it
+        lands on the frame); without support nearby it is chained by its coarse match."""
+        guess = self._carried(t_old, t_new, t_on, old) if self.opt.support else None
         new, ok, prob = self._match(pair, self.prev_gray, gray, old, idx, guess=guess)
-        visible = self._hysteresis(ok, prob, np.zeros(len(idx), bool))
-        self._move_references(idx, visible)
+        on = inside(new, self.width, self.height)
+        self._move_references(idx, on)
         if guess is not None:
-            carried = np.isfinite(guess[:, 0]) & ~visible
+            carried = np.isfinite(guess[:, 0]) & ~on
             new[carried] = guess[carried]
-        return new, visible
+        return new, on, ok, prob
 
     def _sample_px(self) -> float:
         """Video pixels between the fine stage's samples (a coarse node's without it)."""
@@ -540,7 +545,7 @@ class S3Session(OnlineSession):
         """Points idx lost on this frame get the previous frame as their anchor (kept with its
         encoding and grey image) and their position there, old; points visible again on their
         chained track drop theirs. With `support`, a lost point with visible neighbours gets
-        none: `_chain_hidden` searches for it on every frame where they carry it."""
+        none: its search stays centred where they carry it (`_chain_tracked`)."""
         lost = was_visible & ~visible
         if self.opt.support and lost.any() and visible.any():
             w = self._support_weights(self.xy[idx[lost]], self.xy[idx[visible]])
@@ -565,7 +570,8 @@ class S3Session(OnlineSession):
         pair = LazyPair(self.tk.model, enc, cur, self.timer, "rollback transformer")
         a_new, a_ok, a_prob = self._match(pair, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
         sure = a_ok & (a_prob >= self.opt.refind_threshold)
-        self.xy[hid[sure]], self.visible[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], True, -1
+        self.xy[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], -1
+        self.visible[hid[sure]] = self.tracked[hid[sure]] = True
         self._move_references(hid, sure)
 
     def _prune_anchors(self) -> None:
