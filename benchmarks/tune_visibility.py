@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/tune_visibility.py --sweep fine    # the fine stage's settings
     .venv/bin/python benchmarks/tune_visibility.py --sweep support # neighbour support's settings
     .venv/bin/python benchmarks/tune_visibility.py --clips 2 --size 320x256 --frames 12
+    .venv/bin/python benchmarks/tune_visibility.py --first 906 --only "s3 (defaults)"
 
 Clips are rendered in memory with `render_clip` from the validation seeds (900..), never
 from the evaluation seeds (>= 1000) that the README's table uses. Each row runs the whole
@@ -84,16 +85,25 @@ def main() -> None:
     p.add_argument("--points", type=int, default=64, help="query points per clip (64)")
     p.add_argument("--size", type=parse_size, default=(1280, 1024), metavar="WxH", help="frame size (1280x1024)")
     p.add_argument("--sweep", choices=list(SWEEPS), default="visibility")
+    p.add_argument("--first", type=int, default=VALIDATION.start,
+                   help=f"first validation seed ({VALIDATION.start}; 906: the second set of six)")
+    p.add_argument("--only", nargs="+", metavar="LABEL", help="run only the rows with these labels")
     args = p.parse_args()
     w, h = args.size
-    if not 1 <= args.clips <= len(VALIDATION):
-        p.error(f"--clips must be 1-{len(VALIDATION)} (the validation seeds {VALIDATION.start}-{VALIDATION.stop - 1})")
-    seeds = VALIDATION[:args.clips]
+    seeds = range(args.first, args.first + args.clips)
+    if args.clips < 1 or seeds[0] < VALIDATION.start or seeds[-1] >= VALIDATION.stop:
+        p.error(f"--first and --clips must stay within the validation seeds {VALIDATION.start}-{VALIDATION.stop - 1}")
+    rows = SWEEPS[args.sweep]
+    if args.only:
+        unknown = set(args.only) - {label for label, _, _ in rows}
+        if unknown:
+            p.error(f"no such rows in --sweep {args.sweep}: {sorted(unknown)}")
+        rows = [r for r in rows if r[0] in args.only]
     clips = [render_clip(seed, args.frames, w, h, points=args.points) for seed in seeds]
     print(f"{args.clips} validation clips (seeds {seeds[0]}-{seeds[-1]}), {args.frames} frames at {w}x{h}, "
           f"{args.points} points each; torch {torch.__version__}, {torch.get_num_threads()} threads\n")
     print("| setting | OA | AJ | TAP-Vid δavg | STIR δavg | s |\n|---|---|---|---|---|---|")
-    for label, name, options in SWEEPS[args.sweep]:
+    for label, name, options in rows:
         options = dict(options)
         use_classifier = options.pop("classifier", True)
         tracker = make_tracker(name, **options)

@@ -52,3 +52,16 @@ def test_tune_visibility_prints_every_setting():
     for line in rows:                 # OA, AJ, delta_avg and STIR delta_avg are fractions
         values = [float(v) for v in line.strip("| ").split(" | ")[1:5]]
         assert all(0.0 <= v <= 1.0 for v in values), line
+
+
+def test_tune_visibility_runs_only_the_rows_asked_for_on_the_seeds_asked_for():
+    tune = LATENCY.with_name("tune_visibility.py")
+    base = [sys.executable, str(tune), "--clips", "1", "--frames", "4", "--points", "4", "--size", "96x80"]
+    proc = subprocess.run(base + ["--first", "906", "--only", "lk"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "seeds 906-906" in proc.stdout
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| ") and not line.startswith("| setting")]
+    assert [line.split(" | ")[0] for line in rows] == ["| lk"]
+    for bad in (["--only", "no such row"], ["--first", "999", "--clips", "2"]):
+        proc = subprocess.run(base + bad, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr
