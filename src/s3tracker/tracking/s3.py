@@ -263,7 +263,7 @@ class S3Session(OnlineSession):
         self.tk, self.opt = tracker, tracker.options
         n = len(self.queries)
         self.prev: Encoding | None = None              # the previous frame's coarse encoding
-        self.velocity = np.zeros((n, 2), np.float32)    # (N, 2) px, each point's last move while visible
+        self.velocity = np.zeros((n, 2), np.float32)    # (N, 2) px, each point's last move on the frame
         self.prev_gray: np.ndarray | None = None       # (H, W) uint8, for refinement
         self.tracked = np.zeros(n, bool)                # (N,) on the frame: matched (else carried)
         self.anchor_t = np.full(n, -1, dtype=np.int64)  # (N,) anchor frame of hidden points, -1 = chaining
