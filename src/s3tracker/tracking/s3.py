@@ -440,7 +440,7 @@ class S3Session(OnlineSession):
             new[v], on[v], ok[v], prob[v] = self._chain_tracked(pair, gray, idx[v], old[v])
         if len(h):
             new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, gray, idx[h], old[h], old[v], new[v], on[v])
-        visible = self._hysteresis(ok & on, prob, was_visible)
+        visible = self._hysteresis(ok, prob, was_visible)              # ok: on the frame and consistent
         moved = tracked & on
         self.velocity[idx[moved]] = new[moved] - old[moved]
         self.xy[idx], self.tracked[idx], self.visible[idx] = new, on, visible
