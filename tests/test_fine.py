@@ -11,8 +11,10 @@ from s3tracker.model.checkpoint import read_checkpoint
 from s3tracker.model.fine import (FineConfig, FineMatcher, FineNet, sample_descriptors,
                                   window_readout)
 from s3tracker.model.visibility import extract_patches
-from s3tracker.tracking.s3 import DEFAULT_FINE, _packaged
-from s3tracker.train.local_cycle import local_cycle_loss, local_logits, local_views, valid_nodes
+from s3tracker.errors import InputError
+from s3tracker.tracking.s3 import DEFAULT_CHECKPOINT, DEFAULT_FINE, _packaged
+from s3tracker.train.local_cycle import fine_batch, local_cycle_loss, local_logits, local_views, valid_nodes
+from s3tracker.train.occlusions import add_highlights
 from s3tracker.train.trainer import TrainOptions, train
 
 
@@ -91,6 +93,27 @@ def test_views_and_targets_agree():
     assert err < 0.25 * (vb_t - vf_t).abs().mean(1)[valid].mean()
 
 
+def test_highlights_only_brighten_and_follow_their_probability():
+    x = torch.rand(64, 3, 48, 48) * 0.8
+    never = add_highlights(x, torch.Generator().manual_seed(0), 0.0)
+    assert torch.equal(never, x)
+    out = add_highlights(x, torch.Generator().manual_seed(0), 0.5)
+    assert (out >= x).all() and out.max() <= 1.0
+    lit = (out - x).flatten(1).amax(1) > 0.05
+    assert 16 < int(lit.sum()) < 48                        # about half the images
+    covered = ((out - x).mean(1) > 0.05).flatten(1).float().mean(1)[lit]
+    assert float(covered.mean()) < 0.5                      # spots, not a white sheet
+
+
+def test_fine_batch_pastes_highlights_into_the_return_views_only():
+    img = torch.from_numpy(texture(200, 240, seed=3)).permute(2, 0, 1)[None].float().expand(4, -1, -1, -1) / 255
+    plain = fine_batch(img, img, 48, 3, np.random.default_rng(0))
+    lit = fine_batch(img, img, 48, 3, np.random.default_rng(0), highlights=1.0)
+    assert torch.equal(plain[0], lit[0]) and torch.equal(plain[3], lit[3])       # vf_t and tau untouched
+    assert (lit[1] >= plain[1]).all() and (lit[2] >= plain[2]).all()
+    assert not torch.equal(lit[1], plain[1]) and not torch.equal(lit[2], plain[2])
+
+
 @pytest.mark.skipif(not _packaged(DEFAULT_FINE).is_file(), reason="no packaged fine checkpoint")
 def test_shipped_fine_stage_recovers_a_subpixel_shift():
     from s3tracker.model.fine import load_fine
@@ -124,6 +147,24 @@ def test_fine_training_resumes_step_for_step(moving_video, tmp_path):
     assert meta_a["step"] == meta_b["step"] == 4
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert '"loss_readout"' in (tmp_path / "full" / "log.jsonl").read_text()
+
+
+def test_fine_training_starts_from_init_weights_and_refuses_foreign_ones(moving_video, tmp_path):
+    def opts(out, **kw):
+        return TrainOptions(data=[str(moving_video)], out=str(out), stage="fine", steps=1, batch_size=2,
+                            size=(80, 96), view=40, warmup=1, lr=1e-9, checkpoint_every=1, log_every=1,
+                            val_every=0, progress=False, device="cpu", highlights=0.5, **kw)
+
+    init = _packaged(DEFAULT_FINE)
+    if not init.is_file():
+        pytest.skip("no packaged fine checkpoint")
+    _, shipped, _, _ = read_checkpoint(init, kind="fine", config_type=FineConfig)
+    _, tuned, _, _ = read_checkpoint(train(opts(tmp_path / "tuned", init=str(init))), kind="fine",
+                                     config_type=FineConfig)
+    assert all(torch.allclose(tuned[k], shipped[k], atol=1e-6) for k in shipped)   # lr 1e-9: hardly moved
+    with pytest.raises(InputError, match="holds a 's3net' model, expected 'fine'"):
+        train(opts(tmp_path / "foreign", init=str(_packaged(DEFAULT_CHECKPOINT))))
+    assert not (tmp_path / "foreign").exists()
 
 
 @pytest.mark.skipif(not _packaged(DEFAULT_FINE).is_file(), reason="no packaged fine checkpoint")

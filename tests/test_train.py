@@ -47,6 +47,11 @@ def test_cli_train_and_refused_inputs(moving_video, tmp_path, capsys):
     rc = main(["train", "--data", str(moving_video), "--out", str(out), "--steps", "2", "--size", "96x64",
                "--val-every", "0", "--resume", "--device", "cpu"])
     assert rc == 2 and "this run asks for" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["train", "--data", str(moving_video), "--out", str(tmp_path / "other"), "--stage", "fine",
+              "--highlights", "1.5"])
+    assert exit_.value.code == 2 and "must be a probability" in capsys.readouterr().err
+    assert not (tmp_path / "other").exists()
 
 
 @pytest.mark.slow

@@ -49,6 +49,16 @@ def _learning_rate(text: str) -> float:
     return value
 
 
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1], got {text}")
+    return value
+
+
 def _tracker_options(args: argparse.Namespace) -> dict:
     """--checkpoint and --device, which only the model tracker takes."""
     opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "device")
@@ -150,7 +160,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         w, h = args.size
         size = (h, w)
     opts = TrainOptions(data=args.data, out=args.out, config=args.config, stage=args.stage, view=args.view,
-                        steps=args.steps,
+                        highlights=args.highlights, init=args.init, steps=args.steps,
                         batch_size=args.batch_size, size=size, gap=args.gap, lr=args.lr, seed=args.seed,
                         checkpoint_every=args.checkpoint_every, val_every=args.val_every, val_clips=args.val_clips,
                         crop_bottom=args.crop_bottom, resume=args.resume, device=args.device or "auto",
@@ -262,6 +272,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="coarse: the global matcher (default); fine: the local sub-pixel stage")
     r.add_argument("--config", default="small", choices=["small", "base"], help="coarse model size")
     r.add_argument("--view", type=_count(40), default=64, help="fine stage: side of the training views, samples")
+    r.add_argument("--highlights", type=_probability, default=0.0,
+                   help="fine stage: probability that each view a cycle returns through gets specular highlights of its own")
+    r.add_argument("--init", metavar="WEIGHTS", help="start from these weights (model.safetensors or a checkpoint of "
+                                                     "the same stage): fine-tuning; ignored with --resume")
     r.add_argument("--steps", type=_count(1), default=2000)
     r.add_argument("--batch-size", type=_count(1), default=8)
     r.add_argument("--size", type=parse_size, help="WxH the network sees (default: the config's; fine: 640x512)")

@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from s3tracker.model.fine import MARGIN, FineNet
+from s3tracker.train.occlusions import add_highlights
 from s3tracker.train.views import photometric
 
 
@@ -193,9 +194,14 @@ class LocalCycleObjective(nn.Module):
                       "scale": self.net.scale.detach()}, None
 
 
-def fine_batch(img_t: torch.Tensor, img_k: torch.Tensor, size: int, radius: int, rng: np.random.Generator):
-    """A step's views and targets from a frame-pair batch, drawn from `rng` only."""
+def fine_batch(img_t: torch.Tensor, img_k: torch.Tensor, size: int, radius: int, rng: np.random.Generator,
+               highlights: float = 0.0):
+    """A step's views and targets from a frame-pair batch, drawn from `rng` only.
+    `highlights`: the probability that each of vf_k and vb_t gets specular highlights of its
+    own (`add_highlights`)."""
     g = torch.Generator().manual_seed(int(rng.integers(2**62)))
     vf_t, vf_k, vb_t, tau = local_views(img_t, img_k, size, g)
     vf_t, vf_k, vb_t = (photometric(v, g) for v in (vf_t, vf_k, vb_t))
+    if highlights > 0:
+        vf_k, vb_t = add_highlights(vf_k, g, highlights), add_highlights(vb_t, g, highlights)
     return vf_t, vf_k, vb_t, tau, valid_nodes(tau, radius)

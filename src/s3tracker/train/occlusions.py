@@ -223,6 +223,21 @@ def specular_pattern(g: torch.Generator, n: int, size: int) -> tuple[torch.Tenso
     return alpha, tint.expand(n, 3, size, size)
 
 
+def add_highlights(x: torch.Tensor, g: torch.Generator, p: float) -> torch.Tensor:
+    """Specular highlights added, each image with probability p, to images (B, 3, S, S) in
+    [0, 1]: white light (slightly warm) added where a smooth noise field exceeds a random
+    threshold, soft-edged, blobs of about S/8 to S/3, saturating at 1 -> (B, 3, S, S). On
+    wet tissue they move with the light, not the tissue: pasted independently into the
+    views of a cycle, they teach the fine stage to match through them."""
+    b, _, s, _ = x.shape
+    cells = int(torch.randint(3, 9, (1,), generator=g))
+    field = _smooth_noise(g, b, s, (cells, 2 * cells))                             # (B, S, S)
+    light = ((field - _u(g, b, 0.55, 0.75)) / _u(g, b, 0.04, 0.2)).clamp(0, 1)
+    light = light * _u(g, b, 0.4, 1.2) * _coin(g, b, p)
+    tint = torch.stack([torch.ones(b, 1, 1), _u(g, b, 0.9, 1.0), _u(g, b, 0.85, 1.0)], dim=1)   # (B, 3, 1, 1)
+    return (x + light[:, None] * tint).clamp(0, 1)
+
+
 def illumination_field(g: torch.Generator, n: int, size: int, strength: float = 0.35) -> torch.Tensor:
     """(n, 1, P, P) smooth multiplicative gain around 1 (local shading change)."""
     return (1 + _u(g, n, 0, strength)[:, None] * 2 * (_smooth_noise(g, n, size, (2, 4))[:, None] - 0.5))

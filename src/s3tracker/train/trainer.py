@@ -40,6 +40,8 @@ class TrainOptions(RunOptions):
     stage: str = "coarse"                    # "coarse": the global matcher S3Net; "fine": FineNet
     size: tuple[int, int] | None = None      # (H, W); coarse: the config's image_size; fine: the frames' size
     view: int = 64                           # fine: side of the square views, samples
+    highlights: float = 0.0                  # fine: probability of pasted highlights per view (`fine_batch`)
+    init: str | None = None                  # weights to start from (a model or checkpoint file of this stage)
     gap: int = 2
     smooth_weight: float = 0.5
     smooth_start: int = 500                  # steps before the smoothness term ramps in
@@ -51,6 +53,8 @@ class TrainOptions(RunOptions):
         super().check()
         if self.gap < 1:
             raise InputError("--gap must be at least 1")
+        if not 0.0 <= self.highlights <= 1.0:
+            raise InputError("--highlights must be a probability in [0, 1]")
 
 
 def lr_at(step: int, opts: TrainOptions) -> float:
@@ -103,7 +107,7 @@ def build_stage(opts: TrainOptions) -> Stage:
         def batch(bank: FrameBank, step: int, rank: int):
             rng = np.random.default_rng([opts.seed, rank, step])
             img_t, img_k = bank.sample(opts.batch_size, opts.gap, rng)
-            return fine_batch(img_t, img_k, opts.view, radius, rng)
+            return fine_batch(img_t, img_k, opts.view, radius, rng, opts.highlights)
 
         def validator():
             from s3tracker.train.validation import FineValidator
@@ -147,6 +151,17 @@ def _setup_distributed(device: str) -> tuple[int, int, torch.device]:
     return rank, world, dev
 
 
+def _load_init(net: torch.nn.Module, path: str, kind: str, cfg) -> None:
+    """Start from the weights of `path` (a model or checkpoint file of the same stage and
+    config: fine-tuning); `InputError` otherwise. The optimiser and the schedule start afresh."""
+    from s3tracker.model.checkpoint import load_state_checked, read_checkpoint
+
+    saved, state, _, _ = read_checkpoint(path, kind=kind, config_type=type(cfg))
+    if saved != cfg:
+        raise InputError(f"--init {path} holds a {saved.name} model of another shape than this run's {cfg.name}")
+    load_state_checked(net, state, path)
+
+
 def train(opts: TrainOptions) -> Path:
     """Train (or resume) a model; returns the path of the weights-only file."""
     opts.check()
@@ -155,6 +170,8 @@ def train(opts: TrainOptions) -> Path:
     torch.manual_seed(opts.seed)
     stage = build_stage(opts)
     cfg, net = stage.config, stage.net
+    if opts.init and not opts.resume:                  # on --resume the checkpoint has the weights
+        _load_init(net, opts.init, stage.kind, cfg)
     run = RunFolder(opts.out, "model.safetensors", main=main_proc)
 
     objective = stage.objective.to(device)
