@@ -82,17 +82,19 @@ def held(obj, stop: tuple[type, ...]) -> tuple[int, int]:
 
 @pytest.mark.slow
 def test_long_stream_keeps_memory_flat():
-    tracker = tiny_tracker()
+    tracker = tiny_tracker(fine_threshold=0.05)     # nearly every match fails the cycle check: lost, anchored
     tracker.classifier = None          # the cycle check and rollback alone: keeps 1,000 frames fast
     rng = np.random.default_rng(0)
     frames = [texture(64, 80, seed=s) for s in range(4)]
     session = tracker.online(np.array([[0, 20, 20], [0, 40, 30], [0, 60, 50]], np.float64))
-    sizes = []
+    sizes, full = [], 0
     for t in range(1000):
-        session.step(frames[int(rng.integers(4))])          # random jumps: points get lost and anchored
+        session.step(frames[int(rng.integers(4))])          # random jumps
         assert len(session.anchors) <= tracker.options.max_anchors
+        full += len(session.anchors) == tracker.options.max_anchors
         if t % 10 == 9:
             sizes.append(held(session, stop=(S3Tracker,)))  # the session's own state: no weights
+    assert full > 900                                       # the bound is what was reached
     first, second = np.array(sizes[:50]), np.array(sizes[50:])            # frames 0-499, 500-999
     assert (second.max(axis=0) <= first.max(axis=0)).all(), (first.max(axis=0), second.max(axis=0))
 
