@@ -5,6 +5,7 @@
     .venv/bin/python benchmarks/tune_visibility.py --sweep support # neighbour support's settings
     .venv/bin/python benchmarks/tune_visibility.py --clips 2 --size 320x256 --frames 12
     .venv/bin/python benchmarks/tune_visibility.py --first 906 --only "s3 (defaults)"
+    .venv/bin/python benchmarks/tune_visibility.py --only "s3 (defaults)" --without specular
 
 Clips are rendered in memory with `render_clip` from the validation seeds (900..), never
 from the evaluation seeds (>= 1000) that the README's table uses. Each row runs the whole
@@ -15,7 +16,9 @@ rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `
 fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
 frames), and refinement on/off.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
-samples, and sigma.
+samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
+which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
+s3 rows.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import torch
 
 from s3tracker.cli import parse_size
 from s3tracker.data.seeds import VALIDATION
-from s3tracker.data.synthetic import render_clip
+from s3tracker.data.synthetic import NUISANCES, render_clip
 from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
 from s3tracker.tracking import make_tracker
 
@@ -88,6 +91,9 @@ def main() -> None:
     p.add_argument("--first", type=int, default=VALIDATION.start,
                    help=f"first validation seed ({VALIDATION.start}; 906: the second set of six)")
     p.add_argument("--only", nargs="+", metavar="LABEL", help="run only the rows with these labels")
+    p.add_argument("--without", nargs="+", default=[], choices=NUISANCES, metavar="NUISANCE",
+                   help=f"render the clips without these ({', '.join(NUISANCES)})")
+    p.add_argument("--fine-checkpoint", help="fine-stage weights for the s3 rows (default: the packaged ones)")
     args = p.parse_args()
     w, h = args.size
     seeds = range(args.first, args.first + args.clips)
@@ -99,13 +105,17 @@ def main() -> None:
         if unknown:
             p.error(f"no such rows in --sweep {args.sweep}: {sorted(unknown)}")
         rows = [r for r in rows if r[0] in args.only]
-    clips = [render_clip(seed, args.frames, w, h, points=args.points) for seed in seeds]
+    nuisances = [n for n in NUISANCES if n not in args.without]
+    clips = [render_clip(seed, args.frames, w, h, points=args.points, nuisances=nuisances) for seed in seeds]
     print(f"{args.clips} validation clips (seeds {seeds[0]}-{seeds[-1]}), {args.frames} frames at {w}x{h}, "
-          f"{args.points} points each; torch {torch.__version__}, {torch.get_num_threads()} threads\n")
+          f"{args.points} points each, without: {', '.join(args.without) or 'nothing'}; "
+          f"torch {torch.__version__}, {torch.get_num_threads()} threads\n")
     print("| setting | OA | AJ | TAP-Vid δavg | STIR δavg | s |\n|---|---|---|---|---|---|")
     for label, name, options in rows:
         options = dict(options)
         use_classifier = options.pop("classifier", True)
+        if args.fine_checkpoint and name.startswith("s3"):
+            options["fine_checkpoint"] = args.fine_checkpoint
         tracker = make_tracker(name, **options)
         if not use_classifier:
             tracker.classifier = None

@@ -62,6 +62,9 @@ def test_tune_visibility_runs_only_the_rows_asked_for_on_the_seeds_asked_for():
     assert "seeds 906-906" in proc.stdout
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| ") and not line.startswith("| setting")]
     assert [line.split(" | ")[0] for line in rows] == ["| lk"]
-    for bad in (["--only", "no such row"], ["--first", "999", "--clips", "2"]):
+    proc = subprocess.run(base + ["--only", "lk", "--without", "specular", "smoke"], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0 and "without: specular, smoke" in proc.stdout, proc.stdout + proc.stderr
+    for bad in (["--only", "no such row"], ["--first", "999", "--clips", "2"], ["--without", "rain"]):
         proc = subprocess.run(base + bad, capture_output=True, text=True, timeout=300)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr
