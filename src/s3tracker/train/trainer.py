@@ -55,6 +55,8 @@ class TrainOptions(RunOptions):
             raise InputError("--gap must be at least 1")
         if not 0.0 <= self.highlights <= 1.0:
             raise InputError("--highlights must be a probability in [0, 1]")
+        if self.highlights and self.stage != "fine":
+            raise InputError("--highlights applies to --stage fine only")
 
 
 def lr_at(step: int, opts: TrainOptions) -> float:
