@@ -9,6 +9,7 @@ import argparse
 import math
 import sys
 import warnings
+from collections.abc import Callable
 
 from s3tracker.data import seeds
 from s3tracker.errors import InputError
@@ -39,24 +40,21 @@ def _count(low: int):
     return integer
 
 
-def _learning_rate(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
-    return value
+def _real(accept: Callable[[float], bool], requirement: str):
+    """An argparse type: a number for which accept(value) holds ("must be <requirement>" otherwise)."""
+    def number(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+        if not accept(value):
+            raise argparse.ArgumentTypeError(f"must be {requirement}, got {text}")
+        return value
+    return number
 
 
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a probability in [0, 1], got {text}")
-    return value
+_learning_rate = _real(lambda v: math.isfinite(v) and v > 0, "a positive finite number")
+_probability = _real(lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]")
 
 
 def _tracker_options(args: argparse.Namespace) -> dict:
