@@ -240,6 +240,28 @@ def test_carried_can_leave_each_point_out():
     assert np.isnan(alone).all()                                  # a lone point has nobody to follow
 
 
+def test_a_direct_match_that_undoes_drift_is_not_a_slip():
+    s = _session(support_sigma=0.2)
+    start = np.array([[100, 100], [140, 100], [100, 140], [140, 140], [120, 120]], np.float32)
+    s.queries = np.concatenate([np.zeros((5, 1)), start], 1)
+    s.query_t = np.zeros(5, np.int64)
+    limit = s.opt.slip_threshold * s._sample_px()
+    truth = start + [30, 10]                                     # where the tissue is now
+    drift = np.array([[2, 0], [-2, 1], [0, -2], [1, 2], [-1.5, -1.5]], np.float32) * limit
+    old, new = truth - [1, 0] + drift, truth.copy()              # chained tracks drifted apart
+    idx, on = np.arange(5), np.ones(5, bool)
+    s.direct = np.zeros(5, bool)
+    slip, pred = s._slipped(idx, old, new, on)
+    assert slip.all()                                            # each jump leaves its neighbours' moves
+    s.direct = np.ones(5, bool)
+    new[4] += [3 * limit, 0]                                     # ... one direct match on a look-alike
+    slip, _ = s._slipped(idx, old, new, on)
+    np.testing.assert_array_equal(slip, [False, False, False, False, True])
+    new[4], s.query_t[4] = truth[4], 3                           # points queried on another frame
+    slip, _ = s._slipped(idx, old, new, on)                      # do not vouch for it
+    np.testing.assert_array_equal(slip, [False, False, False, False, True])
+
+
 @pytest.mark.slow
 def test_neighbours_carry_occluded_points_and_they_are_found_again():
     # a grey instrument covers a band of the moving texture on frames 4..9; points outside

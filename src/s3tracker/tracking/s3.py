@@ -318,11 +318,13 @@ class S3Session(OnlineSession):
         """The fine stage for points idx around guesses (n, 2) px -> (positions (n, 2), forward-
         backward error (n,) px). Candidates: the direct match from each point's query frame
         and (when `chained`) the matches from its last visible frame and from its milestone
-        frame; the per-point choice is the fine matcher's. Chained, the references of points
-        found visible move on to this frame (`_move_references`), from `self.new_ref`."""
+        frame; the per-point choice is the fine matcher's (`self.direct` (n,): the direct
+        match won). Chained, the references of points found visible move on to this frame
+        (`_move_references`), from `self.new_ref`."""
         t = torch.from_numpy(idx).to(self.tk.device)
         refs = []
-        if self.opt.references in ("both", "direct") or not chained:
+        direct = self.opt.references in ("both", "direct") or not chained
+        if direct:
             refs.append(self.qref.select(t))
         if chained and self.opt.references in ("both", "chain"):
             refs.append(self.cref.select(t))
@@ -330,7 +332,8 @@ class S3Session(OnlineSession):
                 refs.append(self.mref.select(t))
         with self.timer("fine"):
             guess_t = torch.from_numpy(guess).to(self.tk.device)
-            xy, fb, _, _, self.new_ref = self.tk.fine.match(refs, self.frame, guess_t)
+            xy, fb, _, chosen, self.new_ref = self.tk.fine.match(refs, self.frame, guess_t)
+        self.direct = (chosen.cpu().numpy() == 0) & direct
         return xy.cpu().numpy().astype(np.float32), fb.cpu().numpy()
 
     def _match(self, pair: LazyPair, gray0: np.ndarray, gray1: np.ndarray, start: np.ndarray, idx: np.ndarray,
@@ -350,7 +353,7 @@ class S3Session(OnlineSession):
             with self.timer("matching"):
                 flow = start + self._flow(g0, g1, start)
             coarse = flow if coarse is None else np.where(np.isfinite(coarse), coarse, flow).astype(np.float32)
-        fb = None
+        fb, self.direct = None, np.zeros(len(idx), bool)
         if self.tk.fine is not None and len(idx):
             coarse, fb = self._fine(idx, coarse, chained)
         new = self._refine(gray0, gray1, start, coarse)
@@ -468,8 +471,7 @@ class S3Session(OnlineSession):
         on = inside(new, self.width, self.height)
         keep = on
         if self.opt.support and self.opt.slip_threshold > 0:
-            pred = self._carried(old, new, on, old, exclude_self=True)
-            slip = on & (np.linalg.norm(new - pred, axis=1) > self.opt.slip_threshold * self._sample_px())
+            slip, pred = self._slipped(idx, old, new, on)
             new[slip], keep = pred[slip], on & ~slip
         self._move_references(idx, keep)
         return new, on, ok, prob
@@ -490,6 +492,24 @@ class S3Session(OnlineSession):
             new[carried] = guess[carried]
         return new, on, ok, prob
 
+    def _slipped(self, idx: np.ndarray, old: np.ndarray, new: np.ndarray, on: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Points idx moved old -> new (n, 2) px (on (n,): still on the frame) -> (slipped (n,),
+        where their neighbours' moves carry them (n, 2) px). A point slips when its move leaves
+        its neighbours' by more than `slip_threshold` samples, unless its position is a direct
+        match (`self.direct`, from the last `_match`) that agrees as closely with its
+        neighbours' motion since their query frame (the same frame as its own): chained tracks
+        drift apart, and the direct match that brings one back leaves its neighbours' move on
+        that frame without leaving the tissue (`docs/fine_stage.md`)."""
+        limit = self.opt.slip_threshold * self._sample_px()
+        pred = self._carried(old, new, on, old, exclude_self=True)
+        slip = on & (np.linalg.norm(new - pred, axis=1) > limit)
+        if (slip & self.direct).any():
+            start, qt = self.queries[idx, 1:3].astype(np.float32), self.query_t[idx]
+            field = self._carried(start, new, on, start, exclude_self=True, same=qt[:, None] == qt[None])
+            slip &= ~(self.direct & (np.linalg.norm(new - field, axis=1) <= limit))
+        return slip, pred
+
     def _sample_px(self) -> float:
         """Video pixels between the fine stage's samples (a coarse node's without it)."""
         if self.tk.fine is not None:
@@ -503,12 +523,13 @@ class S3Session(OnlineSession):
         return np.exp(-((at[:, None] - src[None]) ** 2).sum(-1) / (2 * sigma * sigma))
 
     def _carried(self, old: np.ndarray, new: np.ndarray, moved_ok: np.ndarray, at: np.ndarray,
-                 exclude_self: bool = False) -> np.ndarray:
+                 exclude_self: bool = False, same: np.ndarray | None = None) -> np.ndarray:
         """Where points at `at` (m, 2) px are carried by the move old -> new (k, 2) px of the
         points with moved_ok (k,): at + the weighted median (per axis; `_support_weights`) of
         their displacements -> (m, 2) px; NaN rows where the weights sum to less than
         SUPPORT_WEIGHT (no neighbours nearby). `exclude_self`: at is old, and each point is
-        carried by the others only."""
+        carried by the others only; `same` (m, k) bool: the pairs allowed to carry (all by
+        default)."""
         out = np.full_like(at, np.nan)
         if not moved_ok.any():
             return out
@@ -516,6 +537,8 @@ class S3Session(OnlineSession):
         w = self._support_weights(at, src)
         if exclude_self:
             w[np.flatnonzero(moved_ok), np.arange(len(src))] = 0.0
+        if same is not None:
+            w = w * same[:, moved_ok]
         for c in range(2):
             order = np.argsort(disp[:, c])
             cw = np.cumsum(w[:, order], axis=1)
