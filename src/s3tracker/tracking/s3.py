@@ -39,7 +39,9 @@ per point:
    changes direction (`docs/fine_stage.md`). A median ignores the few points an instrument
    drags along; a point whose fine match leaves the motion of its neighbours by more than
    `slip_threshold` (3) samples has slipped onto a look-alike or an occluder and is put
-   where they carry it. A point that leaves the frame is carried by its neighbours and
+   where they carry it, unless it is a direct match that their motion since the query
+   frame carries it to as closely (chained tracks drift apart, and that match corrects
+   the drift). A point that leaves the frame is carried by its neighbours and
    searched for there on every frame; it is matched again once its match lands inside.
    Visibility does not steer positions: a point judged hidden is matched like a visible one
    (on every validation set, letting the decision also move hidden points onto their
