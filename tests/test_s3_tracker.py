@@ -250,15 +250,13 @@ def test_a_direct_match_that_undoes_drift_is_not_a_slip():
     drift = np.array([[2, 0], [-2, 1], [0, -2], [1, 2], [-1.5, -1.5]], np.float32) * limit
     old, new = truth - [1, 0] + drift, truth.copy()              # chained tracks drifted apart
     idx, on = np.arange(5), np.ones(5, bool)
-    s.direct = np.zeros(5, bool)
-    slip, pred = s._slipped(idx, old, new, on)
+    slip, pred = s._slipped(idx, old, new, on, np.zeros(5, bool))
     assert slip.all()                                            # each jump leaves its neighbours' moves
-    s.direct = np.ones(5, bool)
     new[4] += [3 * limit, 0]                                     # ... one direct match on a look-alike
-    slip, _ = s._slipped(idx, old, new, on)
+    slip, _ = s._slipped(idx, old, new, on, np.ones(5, bool))
     np.testing.assert_array_equal(slip, [False, False, False, False, True])
     new[4], s.query_t[4] = truth[4], 3                           # points queried on another frame
-    slip, _ = s._slipped(idx, old, new, on)                      # do not vouch for it
+    slip, _ = s._slipped(idx, old, new, on, np.ones(5, bool))    # do not vouch for it
     np.testing.assert_array_equal(slip, [False, False, False, False, True])
 
 

@@ -473,7 +473,7 @@ class S3Session(OnlineSession):
         on = inside(new, self.width, self.height)
         keep = on
         if self.opt.support and self.opt.slip_threshold > 0:
-            slip, pred = self._slipped(idx, old, new, on)
+            slip, pred = self._slipped(idx, old, new, on, self.direct)
             new[slip], keep = pred[slip], on & ~slip
         self._move_references(idx, keep)
         return new, on, ok, prob
@@ -494,22 +494,22 @@ class S3Session(OnlineSession):
             new[carried] = guess[carried]
         return new, on, ok, prob
 
-    def _slipped(self, idx: np.ndarray, old: np.ndarray, new: np.ndarray, on: np.ndarray
+    def _slipped(self, idx: np.ndarray, old: np.ndarray, new: np.ndarray, on: np.ndarray, direct: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
-        """Points idx moved old -> new (n, 2) px (on (n,): still on the frame) -> (slipped (n,),
-        where their neighbours' moves carry them (n, 2) px). A point slips when its move leaves
-        its neighbours' by more than `slip_threshold` samples, unless its position is a direct
-        match (`self.direct`, from the last `_match`) that agrees as closely with its
-        neighbours' motion since their query frame (the same frame as its own): chained tracks
+        """Points idx moved old -> new (n, 2) px (on (n,): still on the frame; direct (n,): the
+        position is the direct match) -> (slipped (n,), where their neighbours' moves carry
+        them (n, 2) px). A point slips when its move leaves its neighbours' by more than
+        `slip_threshold` samples, unless its position is a direct match that agrees as closely
+        with its neighbours' motion since their query frame (the same frame as its own): chained tracks
         drift apart, and the direct match that brings one back leaves its neighbours' move on
         that frame without leaving the tissue (`docs/fine_stage.md`)."""
         limit = self.opt.slip_threshold * self._sample_px()
         pred = self._carried(old, new, on, old, exclude_self=True)
         slip = on & (np.linalg.norm(new - pred, axis=1) > limit)
-        if (slip & self.direct).any():
+        if (slip & direct).any():
             start, qt = self.queries[idx, 1:3].astype(np.float32), self.query_t[idx]
             field = self._carried(start, new, on, start, exclude_self=True, same=qt[:, None] == qt[None])
-            slip &= ~(self.direct & (np.linalg.norm(new - field, axis=1) <= limit))
+            slip &= ~(direct & (np.linalg.norm(new - field, axis=1) <= limit))
         return slip, pred
 
     def _sample_px(self) -> float:
