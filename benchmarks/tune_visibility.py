@@ -8,13 +8,16 @@
     .venv/bin/python benchmarks/tune_visibility.py --only "s3 (defaults)" --without specular
 
 Clips are rendered in memory with `render_clip` from the validation seeds (900..), never
-from the evaluation seeds (>= 1000) that the README's table uses. Each row runs the whole
+from the evaluation seeds (>= 1000) that the README's table uses, and go through H.264 at
+the quality `make-data` writes each seed at (`disk_crf`, CRF 23-28) as the evaluation clips
+do (`--raw`: not; the defaults until 2026-12-17 were chosen on raw clips). Each row runs the whole
 clip set through one tracker setting and prints TAP-Vid occlusion accuracy (OA), average
 Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a Markdown table. The
 rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alone, no
 rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
 fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
-frames), and refinement on/off.
+frames; the chained reference moved on every frame or only after 2, 4, 8 samples of motion),
+and refinement on/off.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
@@ -30,7 +33,7 @@ import torch
 
 from s3tracker.cli import parse_size
 from s3tracker.data.seeds import VALIDATION
-from s3tracker.data.synthetic import NUISANCES, render_clip
+from s3tracker.data.synthetic import NUISANCES, disk_crf, render_clip
 from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
 from s3tracker.tracking import make_tracker
 
@@ -65,6 +68,10 @@ FINE_SETTINGS: list[tuple[str, str, dict]] = [
     ("milestone every 8 frames", "s3", {"milestone_every": 8}),
     ("milestone every 16 frames", "s3", {"milestone_every": 16}),
     ("no re-centred read", "s3", {"recentre": False}),
+    ("chained reference moved every frame", "s3", {"chain_step": 0.0}),
+    ("chained reference moved after 2 samples", "s3", {"chain_step": 2.0}),
+    ("chained reference moved after 4 samples", "s3", {"chain_step": 4.0}),
+    ("chained reference moved after 8 samples", "s3", {"chain_step": 8.0}),
 ]
 
 SUPPORT_SETTINGS: list[tuple[str, str, dict]] = [
@@ -93,6 +100,7 @@ def main() -> None:
     p.add_argument("--only", nargs="+", metavar="LABEL", help="run only the rows with these labels")
     p.add_argument("--without", nargs="+", default=[], choices=NUISANCES, metavar="NUISANCE",
                    help=f"render the clips without these ({', '.join(NUISANCES)})")
+    p.add_argument("--raw", action="store_true", help="skip the H.264 round trip the evaluation clips go through")
     p.add_argument("--fine-checkpoint", help="fine-stage weights for the s3 rows (default: the packaged ones)")
     args = p.parse_args()
     w, h = args.size
@@ -106,9 +114,10 @@ def main() -> None:
             p.error(f"no such rows in --sweep {args.sweep}: {sorted(unknown)}")
         rows = [r for r in rows if r[0] in args.only]
     nuisances = [n for n in NUISANCES if n not in args.without]
-    clips = [render_clip(seed, args.frames, w, h, points=args.points, nuisances=nuisances) for seed in seeds]
+    clips = [render_clip(seed, args.frames, w, h, points=args.points, nuisances=nuisances,
+                         crf=None if args.raw else disk_crf(seed)) for seed in seeds]
     print(f"{args.clips} validation clips (seeds {seeds[0]}-{seeds[-1]}), {args.frames} frames at {w}x{h}, "
-          f"{args.points} points each, without: {', '.join(args.without) or 'nothing'}; "
+          f"{args.points} points each, {'raw' if args.raw else 'H.264 as on disk'}, without: {', '.join(args.without) or 'nothing'}; "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads\n")
     print("| setting | OA | AJ | TAP-Vid δavg | STIR δavg | s |\n|---|---|---|---|---|---|")
     for label, name, options in rows:

@@ -135,7 +135,7 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
 
 
 @pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}, {"support_sigma": 0},
-                                     {"slip_threshold": -1}, {"milestone_every": -1}])
+                                     {"slip_threshold": -1}, {"milestone_every": -1}, {"chain_step": -1}])
 def test_bad_rollback_support_and_milestone_options_are_refused(options):
     with pytest.raises(InputError):
         make_tracker("s3", **options)
@@ -155,6 +155,26 @@ def test_milestone_reference_moves_only_every_k_frames():
             assert torch.equal(m, previous) and not torch.equal(m, c)
         previous = m
     assert session.cref.xy[0, 0] > session.mref.xy[0, 0] + 1.0      # frame 9's reference, frame 8's milestone
+
+
+def test_the_chained_reference_moves_only_once_the_point_has_moved_chain_step_samples():
+    """With chain_step, a point's chained reference stays on its frame until the point's
+    position is that many fine samples away, then moves to the current frame."""
+    session = _trained(chain_step=6.0, visibility=False).online(np.array([[0, 60, 60]], np.float64))
+    limit = 6.0 * session.tk.fine.step(160)                  # shifting(): 160 px wide, 1.5 px
+    moves = 0
+    for t, frame in enumerate(shifting(12, step=0.5)):
+        before = None if session.cref is None else session.cref.xy[0].numpy().copy()
+        session.step(frame)
+        if before is None:
+            continue
+        away = np.linalg.norm(session.xy[0] - before)
+        if np.array_equal(session.cref.xy[0].numpy(), before):
+            assert away < limit
+        else:
+            moves += 1
+            assert away >= limit and np.allclose(session.cref.xy[0].numpy(), session.xy[0])
+    assert 1 <= moves <= 5                                   # 5.5 px of motion: not on every frame
 
 
 @pytest.mark.parametrize("options, encodes", [({"guess": "velocity"}, 0), ({"guess": "coarse"}, 8),

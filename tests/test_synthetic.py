@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from s3tracker.data import synthetic
-from s3tracker.data.synthetic import blob_radius, make_dataset, render_clip
+from s3tracker.data.synthetic import blob_radius, disk_crf, make_dataset, render_clip
 from s3tracker.data.video import open_video, read_frames
 from s3tracker.errors import InputError
 
@@ -159,10 +159,12 @@ def test_make_dataset_writes_stir_layout(tmp_path):
             ir = cv2.imread(str(s / f"{root.name}_{name}.png"), cv2.IMREAD_UNCHANGED)
             assert ir.shape == (H, W)
         assert len(_centres(s / "segmentation" / "icgstartseg.png")) > 0
-    # the on-disk ground truth is the in-memory one
-    mem = render_clip(1000, frames, W, H, points=16)
+    # the on-disk clip is the in-memory one, frames through H.264 at the seed's quality included
+    assert calib["crf"] == disk_crf(1000) and 23 <= disk_crf(1000) <= 28
+    mem = render_clip(1000, frames, W, H, points=16, crf=disk_crf(1000))
     np.testing.assert_array_equal(gt["tracks"], mem.tracks)
     np.testing.assert_array_equal(gt["visible"], mem.visible)
+    assert np.abs(read_frames(seq).astype(int) - mem.frames).mean() < 1.0     # x264 threads vary a little (raw: ~4)
 
 
 def test_deterministic_per_seed():

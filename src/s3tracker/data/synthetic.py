@@ -49,7 +49,7 @@ from s3tracker.data.synthetic_scene import FPS, NUISANCES, Scene
 from s3tracker.data.video import VideoWriter, read_frames
 from s3tracker.errors import InputError
 
-__all__ = ["FPS", "NUISANCES", "SyntheticClip", "render_clip", "make_dataset", "blob_radius", "clip_id"]
+__all__ = ["FPS", "NUISANCES", "SyntheticClip", "render_clip", "make_dataset", "blob_radius", "clip_id", "disk_crf"]
 
 
 def clip_id(seed: int) -> str:
@@ -181,6 +181,12 @@ def _stereo_truth(scene, tracks: np.ndarray, end: np.ndarray, start: np.ndarray)
             "visible_right": inside & ~occ,
             "start_points_3d": scene.points_3d(0, start).astype(np.float32).reshape(-1, 3),
             "end_points_3d": scene.points_3d(T - 1, end).astype(np.float32).reshape(-1, 3)}
+
+
+def disk_crf(seed: int) -> int:
+    """The H.264 quality (CRF 23-28) `make_dataset` writes clip `seed` at: validation that
+    renders in memory passes it to `render_clip` to see the frames the evaluation sees."""
+    return int(np.random.default_rng([seed, 7]).integers(23, 29))
 
 
 def render_clip(seed: int, frames: int, width: int, height: int, points: int = 48,
@@ -344,8 +350,7 @@ def make_dataset(out: str | Path, clips: int, frames: int, width: int, height: i
     try:
         paths = []
         for i in range(clips):
-            crf = int(np.random.default_rng([seed + i, 7]).integers(23, 29))
-            paths.append(_write_clip(out, seed + i, frames, width, height, points, crf, bar, stereo))
+            paths.append(_write_clip(out, seed + i, frames, width, height, points, disk_crf(seed + i), bar, stereo))
         return paths
     finally:
         if bar is not None:

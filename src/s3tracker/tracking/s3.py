@@ -8,7 +8,9 @@ per point:
 1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
    coarse match, learned local features of the full-resolution frame (2 px per sample at
    1280 wide) are matched against references of the point: its query frame (direct, no
-   drift) and its last visible frame (chained); the candidate with the smaller
+   drift) and its last visible frame (chained; with `chain_step` > 0, the frame where it
+   last stood that many samples from the reference: `docs/fine_stage.md`, "Compression");
+   the candidate with the smaller
    forward-backward error wins (the direct one within a sample), read once more in a
    window re-centred on it. `references` = "direct" or "chain" keeps one kind. Optional
    (`milestone_every` K > 0, off by default): a third candidate beside the chained one,
@@ -119,7 +121,9 @@ class S3Options:
     Coarse read-out: radius (nodes of the soft-argmax window), logit_scale.
     Fine stage: references ("both", "direct", "chain"), milestone_every (frames between the
     updates of the milestone reference, a third candidate beside the chained one; 0: none),
-    fine_threshold (forward-backward samples), recentre (read once more around the winner).
+    fine_threshold (forward-backward samples), recentre (read once more around the winner),
+    chain_step (fine samples a point must move from its chained reference before that
+    reference moves to its current frame; 0: on every frame).
     Refinement: max_refine (coarse nodes a refined point may move from its coarse match), lk.
     Visibility: cycle_threshold (working-resolution px, without the fine stage),
     classifier_threshold (a visible point is lost below it), refind_threshold (a hidden point
@@ -150,12 +154,13 @@ class S3Options:
     slip_threshold: float = 3.0
     milestone_every: int = 0
     guess: str = "coarse"
+    chain_step: float = 0.0
 
     def __post_init__(self):
         if self.refind_every < 1 or self.max_anchors < 0 or self.milestone_every < 0:
             raise InputError("refind_every must be at least 1, max_anchors and milestone_every at least 0")
-        if not self.support_sigma > 0 or not self.slip_threshold >= 0:
-            raise InputError("support_sigma must be positive and slip_threshold at least 0")
+        if not self.support_sigma > 0 or not self.slip_threshold >= 0 or not self.chain_step >= 0:
+            raise InputError("support_sigma must be positive, slip_threshold and chain_step at least 0")
         if self.guess not in GUESSES:
             raise InputError(f"guess must be one of {', '.join(GUESSES)}, got {self.guess!r}")
         if self.references not in REFERENCES:
@@ -557,14 +562,17 @@ class S3Session(OnlineSession):
 
     def _move_references(self, idx: np.ndarray, found: np.ndarray) -> None:
         """The fine stage's chained references of points idx[found] move to this frame (from
-        the last `_fine` call, whose points were idx), and so do their milestone references
-        on every `milestone_every`-th frame."""
+        the last `_fine` call, whose points were idx) where the points stand at least
+        `chain_step` samples from them, and their milestone references do on every
+        `milestone_every`-th frame."""
         if self.tk.fine is not None and found.any():
             keep = torch.from_numpy(np.flatnonzero(found)).to(self.tk.device)
             at, ref = torch.from_numpy(idx).to(self.tk.device)[keep], self.new_ref.select(keep)
-            self.cref.update(at, ref)
             if self.opt.milestone_every and self.t % self.opt.milestone_every == 0:
                 self.mref.update(at, ref)
+            moved = (ref.xy - self.cref.xy[at]).norm(dim=1) >= self.opt.chain_step * self._sample_px()
+            keep = torch.nonzero(moved).flatten()
+            self.cref.update(at[keep], ref.select(keep))
 
     def _anchor_lost(self, idx: np.ndarray, old: np.ndarray, was_visible: np.ndarray, visible: np.ndarray) -> None:
         """Points idx lost on this frame get the previous frame as their anchor (kept with its

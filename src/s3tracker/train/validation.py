@@ -2,7 +2,8 @@
 
 Their ground truth is used only for this log, never by the loss. The clips are the first
 validation seeds (VAL_SEED + i, `s3tracker.data.seeds.VALIDATION`: 900-999), disjoint from
-the training (< 900) and the evaluation (>= 1000) seeds.
+the training (< 900) and the evaluation (>= 1000) seeds, and go through H.264 at the
+quality `make-data` would write them at (`disk_crf`), as the evaluation clips do.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import numpy as np
 import torch
 
 from s3tracker.data.seeds import VALIDATION
-from s3tracker.data.synthetic import render_clip
+from s3tracker.data.synthetic import disk_crf, render_clip
 from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
 from s3tracker.model.fine import FineMatcher, FineNet
 from s3tracker.model.network import S3Net
@@ -24,7 +25,7 @@ MAX_VAL_CLIPS = len(VALIDATION)
 class Validator:
     def __init__(self, size: tuple[int, int], clips: int, frames: int = 24):
         h, w = size
-        self.clips = [render_clip(VAL_SEED + i, frames, 2 * w, 2 * h, points=48) for i in range(clips)]
+        self.clips = [render_clip(VAL_SEED + i, frames, 2 * w, 2 * h, points=48, crf=disk_crf(VAL_SEED + i)) for i in range(clips)]
 
     @torch.no_grad()
     def __call__(self, net: S3Net) -> dict[str, float]:
@@ -55,7 +56,7 @@ class FineValidator:
 
     def __init__(self, clips: int, frames: int = 24, coarse_error: float = 8.0):
         rng = np.random.default_rng(VAL_SEED)
-        self.clips = [render_clip(VAL_SEED + i, frames, 1280, 1024, points=48) for i in range(clips)]
+        self.clips = [render_clip(VAL_SEED + i, frames, 1280, 1024, points=48, crf=disk_crf(VAL_SEED + i)) for i in range(clips)]
         self.noise = [rng.uniform(-coarse_error, coarse_error, size=c.tracks.shape) for c in self.clips]
 
     @torch.no_grad()
