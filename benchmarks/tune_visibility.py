@@ -16,7 +16,8 @@ Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a Markdown t
 rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alone, no
 rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
 fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
-frames; the chained reference moved on every frame or only after 2, 4, 8 samples of motion),
+frames; the chained reference moved on every frame or only after 4 or 8 samples of motion,
+against the default 2),
 and refinement on/off.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
@@ -69,7 +70,6 @@ FINE_SETTINGS: list[tuple[str, str, dict]] = [
     ("milestone every 16 frames", "s3", {"milestone_every": 16}),
     ("no re-centred read", "s3", {"recentre": False}),
     ("chained reference moved every frame", "s3", {"chain_step": 0.0}),
-    ("chained reference moved after 2 samples", "s3", {"chain_step": 2.0}),
     ("chained reference moved after 4 samples", "s3", {"chain_step": 4.0}),
     ("chained reference moved after 8 samples", "s3", {"chain_step": 8.0}),
 ]

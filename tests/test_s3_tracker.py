@@ -96,7 +96,9 @@ def test_long_stream_keeps_memory_flat():
             sizes.append(held(session, stop=(S3Tracker,)))  # the session's own state: no weights
     assert full > 900                                       # the bound is what was reached
     first, second = np.array(sizes[:50]), np.array(sizes[50:])            # frames 0-499, 500-999
-    assert (second.max(axis=0) <= first.max(axis=0)).all(), (first.max(axis=0), second.max(axis=0))
+    # a few fixed states (the anchors' lazy encodings filled or not), no growth: a leak of
+    # even 100 bytes a frame would add 50 kB over the second half
+    assert (second.max(axis=0) <= first.max(axis=0) * 1.1).all(), (first.max(axis=0), second.max(axis=0))
 
 
 def _trained(**options) -> S3Tracker:

@@ -8,11 +8,13 @@ per point:
 1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
    coarse match, learned local features of the full-resolution frame (2 px per sample at
    1280 wide) are matched against references of the point: its query frame (direct, no
-   drift) and its last visible frame (chained; with `chain_step` > 0, the frame where it
-   last stood that many samples from the reference: `docs/fine_stage.md`, "Compression");
-   the candidate with the smaller
+   drift) and its last visible frame (chained); the candidate with the smaller
    forward-backward error wins (the direct one within a sample), read once more in a
-   window re-centred on it. `references` = "direct" or "chain" keeps one kind. Optional
+   window re-centred on it. The chained reference moves to the current frame only once the
+   point stands `chain_step` (2) samples from it: compression artefacts stay on the image
+   grid while the tissue moves, and re-reading a point on every frame of slow motion
+   accumulates their pull toward zero motion (`docs/fine_stage.md`, "Compression").
+   `references` = "direct" or "chain" keeps one kind. Optional
    (`milestone_every` K > 0, off by default): a third candidate beside the chained one,
    the chained reference as it stood at the last multiple of K frames, as MFT keeps
    references further back (it helped the synthetic validation clips and hurt the real
@@ -154,7 +156,7 @@ class S3Options:
     slip_threshold: float = 3.0
     milestone_every: int = 0
     guess: str = "coarse"
-    chain_step: float = 0.0
+    chain_step: float = 2.0
 
     def __post_init__(self):
         if self.refind_every < 1 or self.max_anchors < 0 or self.milestone_every < 0:
