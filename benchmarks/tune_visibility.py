@@ -17,8 +17,7 @@ rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alo
 rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
 fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
 frames; the chained reference moved on every frame or only after 4 or 8 samples of motion,
-against the default 2),
-and refinement on/off.
+against the default 2), and refinement on/off.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the

@@ -25,7 +25,8 @@ MAX_VAL_CLIPS = len(VALIDATION)
 class Validator:
     def __init__(self, size: tuple[int, int], clips: int, frames: int = 24):
         h, w = size
-        self.clips = [render_clip(VAL_SEED + i, frames, 2 * w, 2 * h, points=48, crf=disk_crf(VAL_SEED + i)) for i in range(clips)]
+        self.clips = [render_clip(VAL_SEED + i, frames, 2 * w, 2 * h, points=48, crf=disk_crf(VAL_SEED + i))
+                      for i in range(clips)]
 
     @torch.no_grad()
     def __call__(self, net: S3Net) -> dict[str, float]:
@@ -56,7 +57,8 @@ class FineValidator:
 
     def __init__(self, clips: int, frames: int = 24, coarse_error: float = 8.0):
         rng = np.random.default_rng(VAL_SEED)
-        self.clips = [render_clip(VAL_SEED + i, frames, 1280, 1024, points=48, crf=disk_crf(VAL_SEED + i)) for i in range(clips)]
+        self.clips = [render_clip(VAL_SEED + i, frames, 1280, 1024, points=48, crf=disk_crf(VAL_SEED + i))
+                      for i in range(clips)]
         self.noise = [rng.uniform(-coarse_error, coarse_error, size=c.tracks.shape) for c in self.clips]
 
     @torch.no_grad()
