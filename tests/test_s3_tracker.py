@@ -165,7 +165,7 @@ def test_the_chained_reference_moves_only_once_the_point_has_moved_chain_step_sa
     session = _trained(chain_step=6.0, visibility=False).online(np.array([[0, 60, 60]], np.float64))
     limit = 6.0 * session.tk.fine.step(160)                  # shifting(): 160 px wide, 1.5 px
     moves = 0
-    for t, frame in enumerate(shifting(12, step=0.5)):
+    for frame in shifting(12, step=0.5):
         before = None if session.cref is None else session.cref.xy[0].numpy().copy()
         session.step(frame)
         if before is None:

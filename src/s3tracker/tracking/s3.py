@@ -572,8 +572,8 @@ class S3Session(OnlineSession):
             at, ref = torch.from_numpy(idx).to(self.tk.device)[keep], self.new_ref.select(keep)
             if self.opt.milestone_every and self.t % self.opt.milestone_every == 0:
                 self.mref.update(at, ref)
-            far = (ref.xy - self.cref.xy[at]).norm(dim=1) >= self.opt.chain_step * self._sample_px()
-            far = torch.nonzero(far).flatten()
+            limit = self.opt.chain_step * self._sample_px()
+            far = torch.nonzero((ref.xy - self.cref.xy[at]).norm(dim=1) >= limit).flatten()
             self.cref.update(at[far], ref.select(far))
 
     def _anchor_lost(self, idx: np.ndarray, old: np.ndarray, was_visible: np.ndarray, visible: np.ndarray) -> None:
