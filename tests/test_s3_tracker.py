@@ -137,7 +137,8 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
 
 
 @pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}, {"support_sigma": 0},
-                                     {"slip_threshold": -1}, {"milestone_every": -1}, {"chain_step": -1}])
+                                     {"slip_threshold": -1}, {"milestone_every": -1}, {"chain_step": -1},
+                                     {"antialias": -1}])
 def test_bad_rollback_support_and_milestone_options_are_refused(options):
     with pytest.raises(InputError):
         make_tracker("s3", **options)
@@ -177,6 +178,20 @@ def test_the_chained_reference_moves_only_once_the_point_has_moved_chain_step_sa
             moves += 1
             assert away >= limit and np.allclose(session.cref.xy[0].numpy(), session.xy[0])
     assert 1 <= moves <= 5                                   # 5.5 px of motion: not on every frame
+
+
+@pytest.mark.parametrize("width, antialias, sigma", [(1280, 1.0, 3 ** 0.5), (1280, 2.0, 2 * 3 ** 0.5),
+                                                     (1280, 0.0, 0.0), (640, 1.0, 0.0)])
+def test_the_fine_stage_samples_a_frame_low_passed_where_its_samples_are_sparser_than_pixels(width, antialias, sigma):
+    """antialias: Gaussian sigma = antialias x sqrt(step^2 - 1) px before the fine stage
+    samples a frame every step = width / 640 px; none at one sample a pixel (as in training)."""
+    frame = texture(96, width, seed=5)
+    session = _trained(antialias=antialias, visibility=False).online(np.array([[0, 40, 40]], np.float64))
+    session.step(frame)
+    expected = cv2.GaussianBlur(frame, (0, 0), sigma) if sigma else frame
+    seen = (session.frame[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    np.testing.assert_array_equal(seen, expected)
+    assert sigma == 0 or np.abs(seen.astype(int) - frame).mean() > 1    # the blur is not a no-op
 
 
 @pytest.mark.parametrize("options, encodes", [({"guess": "velocity"}, 0), ({"guess": "coarse"}, 8),

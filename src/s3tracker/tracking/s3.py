@@ -7,7 +7,9 @@ per point:
 
 1. Fine stage (`fine`, the packaged `fine.safetensors`; `docs/fine_stage.md`): around the
    coarse match, learned local features of the full-resolution frame (2 px per sample at
-   1280 wide) are matched against references of the point: its query frame (direct, no
+   1280 wide; the frame low-passed first where samples are sparser than its pixels,
+   `antialias`: the fine stage trained at one sample a pixel, and H.264's artefacts
+   alias otherwise) are matched against references of the point: its query frame (direct, no
    drift) and its last visible frame (chained); the candidate with the smaller
    forward-backward error wins (the direct one within a sample), read once more in a
    window re-centred on it. The chained reference moves to the current frame only once the
@@ -125,7 +127,8 @@ class S3Options:
     updates of the milestone reference, a third candidate beside the chained one; 0: none),
     fine_threshold (forward-backward samples), recentre (read once more around the winner),
     chain_step (fine samples a point must move from its chained reference before that
-    reference moves to its current frame; 0: on every frame).
+    reference moves to its current frame; 0: on every frame), antialias (the frame's blur
+    before the fine stage samples it, `S3Session._low_pass`; 0: none).
     Refinement: max_refine (coarse nodes a refined point may move from its coarse match), lk.
     Visibility: cycle_threshold (working-resolution px, without the fine stage),
     classifier_threshold (a visible point is lost below it), refind_threshold (a hidden point
@@ -157,12 +160,13 @@ class S3Options:
     milestone_every: int = 0
     guess: str = "coarse"
     chain_step: float = 2.0
+    antialias: float = 1.0
 
     def __post_init__(self):
         if self.refind_every < 1 or self.max_anchors < 0 or self.milestone_every < 0:
             raise InputError("refind_every must be at least 1, max_anchors and milestone_every at least 0")
-        if not self.support_sigma > 0 or not self.slip_threshold >= 0 or not self.chain_step >= 0:
-            raise InputError("support_sigma must be positive, slip_threshold and chain_step at least 0")
+        if not self.support_sigma > 0 or not min(self.slip_threshold, self.chain_step, self.antialias) >= 0:
+            raise InputError("support_sigma must be positive, slip_threshold, chain_step and antialias at least 0")
         if self.guess not in GUESSES:
             raise InputError(f"guess must be one of {', '.join(GUESSES)}, got {self.guess!r}")
         if self.references not in REFERENCES:
@@ -280,7 +284,7 @@ class S3Session(OnlineSession):
         self.anchors: dict[int, tuple[Encoding, np.ndarray]] = {}   # frame -> (encoding, grey)
         self.ref: torch.Tensor | None = None            # (N, 3, P, P) patches at the query frames
         self.image: torch.Tensor | None = None          # (1, 3, h, w) current frame at working size, [0, 1]
-        self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1] (fine stage)
+        self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1], low-passed (fine stage)
         self.qref = None                                # fine references at the query frames (N points)
         self.cref = None                                # fine references at the last visible frame (N points)
         self.mref = None                                # ... at the last milestone frame (with milestone_every)
@@ -295,8 +299,19 @@ class S3Session(OnlineSession):
             x = torch.from_numpy(small).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
             self.image = x
             if self.tk.fine is not None:
-                self.frame = torch.from_numpy(frame).to(self.tk.device).permute(2, 0, 1)[None].float() / 255.0
+                full = torch.from_numpy(self._low_pass(frame)).to(self.tk.device)
+                self.frame = full.permute(2, 0, 1)[None].float() / 255.0
         return Encoding(self.tk.model, x, self.timer)
+
+    def _low_pass(self, frame: np.ndarray) -> np.ndarray:
+        """The frame (H, W, 3) uint8 the fine stage samples: Gaussian-blurred with sigma =
+        `antialias` x sqrt(step^2 - 1) video px where it samples every step > 1 px, so that
+        detail (and compression artefacts) finer than its samples does not alias into them;
+        unchanged at step <= 1 (videos at most the fine width wide, as in training)."""
+        step = self.tk.fine.step(frame.shape[1])
+        if self.opt.antialias <= 0 or step <= 1:
+            return frame
+        return cv2.GaussianBlur(frame, (0, 0), self.opt.antialias * float(np.sqrt(step * step - 1)))
 
     def _work_scale(self) -> float:
         """Working-resolution pixels per video pixel (at most 1: a video smaller than the
