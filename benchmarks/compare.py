@@ -9,7 +9,7 @@ used for training), runs `s3tracker evaluate` for each tracker, prints a Markdow
 (STIR delta_avg and EPE, TAP-Vid delta_avg, AJ and OA, ms/frame median and P95), and
 draws STIR accuracy against threshold to docs/stir_accuracy.png. `--ablation` runs the
 rows of `ABLATION` instead (s3 with one part switched: the guess, milestone reference,
-chained reference's step, neighbour support, references, fine stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame
+chained reference's step, the fine stage's low-pass, neighbour support, references, fine stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame
 for each.
 """
 
@@ -32,6 +32,7 @@ ABLATION: list[tuple[str, str, dict]] = [
     ("the neighbours' velocity as the guess", "s3", {"guess": "velocity"}),
     ("a milestone reference every 8 frames", "s3", {"milestone_every": 8}),
     ("the chained reference moved on every frame", "s3", {"chain_step": 0.0}),
+    ("the fine stage's frame not low-passed", "s3", {"antialias": 0.0}),
     ("no neighbour support", "s3", {"support": False}),
     ("support without the slip check", "s3", {"slip_threshold": 0.0}),
     ("chained only", "s3", {"references": "chain"}),

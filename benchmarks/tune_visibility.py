@@ -17,7 +17,7 @@ rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alo
 rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
 fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
 frames; the chained reference moved on every frame or only after 4 or 8 samples of motion,
-against the default 2), and refinement on/off.
+against the default 2), the fine stage's low-pass off or doubled, and refinement on/off.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
@@ -71,6 +71,8 @@ FINE_SETTINGS: list[tuple[str, str, dict]] = [
     ("chained reference moved every frame", "s3", {"chain_step": 0.0}),
     ("chained reference moved after 4 samples", "s3", {"chain_step": 4.0}),
     ("chained reference moved after 8 samples", "s3", {"chain_step": 8.0}),
+    ("fine stage's frame not low-passed", "s3", {"antialias": 0.0}),
+    ("fine stage's frame low-passed twice as much", "s3", {"antialias": 2.0}),
 ]
 
 SUPPORT_SETTINGS: list[tuple[str, str, dict]] = [
