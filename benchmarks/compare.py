@@ -9,8 +9,8 @@ used for training), runs `s3tracker evaluate` for each tracker, prints a Markdow
 (STIR delta_avg and EPE, TAP-Vid delta_avg, AJ and OA, ms/frame median and P95), and
 draws STIR accuracy against threshold to docs/stir_accuracy.png. `--ablation` runs the
 rows of `ABLATION` instead (s3 with one part switched: the guess, milestone reference,
-chained reference's step, the fine stage's low-pass, neighbour support, references, fine stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame
-for each.
+chained reference's step, the fine stage's low-pass, neighbour support, references, fine
+stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame for each.
 """
 
 from __future__ import annotations
