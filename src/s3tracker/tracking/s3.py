@@ -308,7 +308,7 @@ class S3Session(OnlineSession):
         `antialias` x sqrt(step^2 - 1) video px where it samples every step > 1 px, so that
         detail (and compression artefacts) finer than its samples does not alias into them;
         unchanged at step <= 1 (videos at most the fine width wide, as in training)."""
-        step = self.tk.fine.step(frame.shape[1])
+        step = self._sample_px()
         if self.opt.antialias <= 0 or step <= 1:
             return frame
         return cv2.GaussianBlur(frame, (0, 0), self.opt.antialias * float(np.sqrt(step * step - 1)))
