@@ -61,7 +61,8 @@ from s3tracker.cli import parse_size
 S3_FAMILY = ("s3", "s3-lk", "s3-novis", "s3-coarse")
 CLASSICAL = ("lk", "dis", "zero")
 GRID_TRACKERS = S3_FAMILY + ("lk",)          # the trackers also run on the grid
-SECTIONS = ("resize", "encoder", "transformer", "matching", "fine", "refinement", "visibility", "rollback transformer")
+SECTIONS = ("resize", "encoder", "transformer", "matching", "fine", "refinement", "visibility", "rollback transformer",
+            "re-detection transformer")
 SEED = 1500
 
 

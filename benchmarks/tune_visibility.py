@@ -14,7 +14,7 @@ do (`--raw`: not; the defaults until 2026-12-17 were chosen on raw clips). Each 
 clip set through one tracker setting and prints TAP-Vid occlusion accuracy (OA), average
 Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a Markdown table. The
 rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alone, no
-rollback (`max_anchors=0`), and the thresholds on either side of the defaults. `--sweep
+rollback (`max_anchors=0`), no re-detection from the query frame (`redetect_every=0`), and the thresholds on either side of the defaults. `--sweep
 fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
 frames; the chained reference moved on every frame or only after 4 or 8 samples of motion,
 against the default 2), the fine stage's low-pass off or doubled, and refinement on/off.
@@ -53,6 +53,10 @@ SETTINGS: list[tuple[str, str, dict]] = [
     ("re-find 0.99", "s3", {"refind_threshold": 0.99}),
     ("re-find every frame", "s3", {"refind_every": 1}),
     ("4 anchors", "s3", {"max_anchors": 4}),
+    ("no re-detection", "s3", {"redetect_every": 0}),
+    ("re-detection every frame", "s3", {"redetect_every": 1}),
+    ("consensus within 0.5 node", "s3", {"consensus_tolerance": 0.5}),
+    ("consensus share 0.3", "s3", {"consensus_share": 0.3}),
 ]
 
 FINE_SETTINGS: list[tuple[str, str, dict]] = [

@@ -138,7 +138,8 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
 
 @pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}, {"support_sigma": 0},
                                      {"slip_threshold": -1}, {"milestone_every": -1}, {"chain_step": -1},
-                                     {"antialias": -1}])
+                                     {"antialias": -1}, {"redetect_every": -1}, {"consensus_tolerance": 0},
+                                     {"consensus_share": 1.5}])
 def test_bad_rollback_support_and_milestone_options_are_refused(options):
     with pytest.raises(InputError):
         make_tracker("s3", **options)
@@ -192,6 +193,31 @@ def test_the_fine_stage_samples_a_frame_low_passed_where_its_samples_are_sparser
     seen = (session.frame[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
     np.testing.assert_array_equal(seen, expected)
     assert sigma == 0 or np.abs(seen.astype(int) - frame).mean() > 1    # the blur is not a no-op
+
+
+def test_a_hidden_point_off_its_tissue_is_re_detected_from_its_query_frame():
+    """Re-detection: the points of a query frame agree on one motion (the texture shifts), so
+    a hidden point knocked off its tissue is found again where that motion carries it, and is
+    visible there; without re-detection it stays where it was knocked to."""
+    step = 3.0
+    frames = shifting(8, width=640, height=512, step=step)
+    xs, ys = np.meshgrid(np.linspace(120, 520, 4), np.linspace(120, 390, 3))
+    q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1)
+    truth = q[0, 1:] + [step * 7, 0]
+    for every in (2, 0):
+        session = _trained(redetect_every=every).online(q)
+        for t, frame in enumerate(frames):
+            if t == 5:                                   # knocked 40 px off, hidden (a slip, say)
+                session.xy[0] += [0, 40]
+                session.visible[0] = False
+            xy, visible = session.step(frame)
+        err = np.linalg.norm(xy[0] - truth)
+        if every:
+            assert err < 1.0 and visible[0], err
+            assert len(session.query_enc) == 1
+        else:
+            assert err > 30 and not visible[0], err
+            assert not session.query_enc
 
 
 @pytest.mark.parametrize("options, encodes", [({"guess": "velocity"}, 0), ({"guess": "coarse"}, 8),

@@ -49,9 +49,10 @@ per point:
    frame carries it to as closely (chained tracks drift apart, and that match corrects
    the drift). A point that leaves the frame is carried by its neighbours and
    searched for there on every frame; it is matched again once its match lands inside.
-   Visibility does not steer positions: a point judged hidden is matched like a visible one
+   Visibility does not steer chaining: a point judged hidden is matched like a visible one
    (on every validation set, letting the decision also move hidden points onto their
-   neighbours' motion lost accuracy: `docs/fine_stage.md`).
+   neighbours' motion lost accuracy: `docs/fine_stage.md`); only rollback and re-detection
+   (4, 5) move hidden points elsewhere.
 4. Rollback, for points judged hidden without support (a lone point, or all its neighbours
    hidden): an instrument can drag a lone point's chained match along. It keeps an anchor,
    its last visible frame (encoding, grey image) and its position there. On later frames it
@@ -63,12 +64,27 @@ per point:
    `refind_every` (2) frames per anchor, which halves its cost (a pair transformer pass per
    anchor) at no loss on the validation clips; a point is re-found at most one frame late.
 
+5. Re-detection from the query frame (`redetect_every` (2) frames; 0: off), for points
+   judged hidden whatever their support (a point lost for long, e.g. while a fast camera
+   took its tissue away and back, stays lost by chaining, as the fine window around its
+   guess is +-8 samples): the query frame's points are matched from it to the current
+   frame directly by the coarse walk over the whole frame (MFT's delta = infinity, one
+   transformer pass per query frame). One match alone is too ambiguous to trust at long
+   gaps (look-alikes), so they are used only where most agree on one motion: a homography
+   (`tracking.consensus`) that at least `consensus_share` (0.5) of them follow within
+   `consensus_tolerance` (1) coarse node. A hidden point is searched for by the fine
+   stage's direct reference where that homography carries it, and found there (visible,
+   chaining on from it) when the match is consistent within `REDETECT_CYCLE` samples,
+   stays within the tolerance, passes `refind_threshold`, and looks more like the point
+   than its current position does. Nothing is computed while every point is visible.
+
 At most `max_anchors` (2) anchor frames are kept (memory and time stay bounded, whatever
 the video's length); when more are needed, the points of the oldest anchor give up
 re-finding and stay on their chained tracks, hidden until these pass `refind_threshold`.
 The defaults were chosen on validation clips (seeds 900-905 at 1280x1024,
 `benchmarks/tune_visibility.py`; the support settings also on `endonerf_pulling.mp4` in
-`benchmarks/real_occlusion.py`), never on the evaluation seeds or the held-out real clip.
+`benchmarks/real_occlusion.py`; re-detection also on the round trip's validation warps,
+seeds 11 and 12), never on the evaluation seeds or the held-out real clip.
 """
 
 from __future__ import annotations
@@ -87,6 +103,7 @@ from s3tracker.model.matching import flow_at
 from s3tracker.model.network import S3Net
 from s3tracker.tracking.base import OnlineSession, Tracker, inside
 from s3tracker.tracking.classical import LKSettings, to_gray
+from s3tracker.tracking.consensus import consensus_homography, project
 
 DEFAULT_CHECKPOINT = "s3_small.safetensors"
 DEFAULT_VISIBILITY = "visibility.safetensors"
@@ -110,6 +127,13 @@ def default_checkpoint() -> Path:
 SUPPORT_WEIGHT = 1.0
 """A point has support when its neighbours' weights (`S3Session._support_weights`) sum to at
 least this: about one neighbour within a sigma."""
+
+REDETECT_MIN_POINTS = 8
+"""Points a query frame needs for re-detection from it: a consensus among fewer means little."""
+
+REDETECT_CYCLE = 1.0
+"""A re-detected match's largest forward-backward error, in fine samples (half the cycle
+check's: a point moved across the frame needs a sharper match than one that stays)."""
 
 REFINE_LK = LKSettings(win_size=21, max_level=1, max_iter=20, eps=0.03)
 """The refinement's Lucas-Kanade solve: one pyramid level (the coarse match is already within
@@ -161,10 +185,16 @@ class S3Options:
     guess: str = "coarse"
     chain_step: float = 2.0
     antialias: float = 1.0
+    redetect_every: int = 2
+    consensus_tolerance: float = 1.0
+    consensus_share: float = 0.5
 
     def __post_init__(self):
-        if self.refind_every < 1 or self.max_anchors < 0 or self.milestone_every < 0:
-            raise InputError("refind_every must be at least 1, max_anchors and milestone_every at least 0")
+        if self.refind_every < 1 or min(self.max_anchors, self.milestone_every, self.redetect_every) < 0:
+            raise InputError("refind_every must be at least 1, max_anchors, milestone_every and redetect_every "
+                             "at least 0")
+        if not self.consensus_tolerance > 0 or not 0 < self.consensus_share <= 1:
+            raise InputError("consensus_tolerance must be positive, consensus_share in (0, 1]")
         if not self.support_sigma > 0 or not min(self.slip_threshold, self.chain_step, self.antialias) >= 0:
             raise InputError("support_sigma must be positive, slip_threshold, chain_step and antialias at least 0")
         if self.guess not in GUESSES:
@@ -282,6 +312,7 @@ class S3Session(OnlineSession):
         self.anchor_t = np.full(n, -1, dtype=np.int64)  # (N,) anchor frame of hidden points, -1 = chaining
         self.anchor_xy = np.zeros((n, 2), np.float32)   # (N, 2) position at the anchor frame
         self.anchors: dict[int, tuple[Encoding, np.ndarray]] = {}   # frame -> (encoding, grey)
+        self.query_enc: dict[int, Encoding] = {}      # query frame -> its encoding (re-detection)
         self.ref: torch.Tensor | None = None            # (N, 3, P, P) patches at the query frames
         self.image: torch.Tensor | None = None          # (1, 3, h, w) current frame at working size, [0, 1]
         self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1], low-passed (fine stage)
@@ -436,6 +467,8 @@ class S3Session(OnlineSession):
             if self.ref is None:
                 self.ref = torch.zeros((len(self.queries),) + tuple(patches.shape[1:]), device=patches.device)
             self.ref[torch.from_numpy(np.flatnonzero(joining)).to(patches.device)] = patches
+        if self.opt.redetect_every and joining.sum() >= REDETECT_MIN_POINTS:
+            self.query_enc[self.t] = self.prev
 
     @torch.inference_mode()
     def _advance(self, frame: np.ndarray) -> None:
@@ -445,6 +478,10 @@ class S3Session(OnlineSession):
             self._anchor_lost(idx, old, was_visible, visible)
         for a in self._due_anchors():
             self._refind(a, cur, gray)
+        if self.opt.visibility and self.tk.fine is not None and self.opt.redetect_every \
+                and self.t % self.opt.redetect_every == 0:
+            for q in self.query_enc:
+                self._redetect(q, cur)
         self._prune_anchors()
         self.prev, self.prev_gray = cur, gray
 
@@ -622,6 +659,47 @@ class S3Session(OnlineSession):
         sure = a_ok & (a_prob >= self.opt.refind_threshold)
         self.xy[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], -1
         self.visible[hid[sure]] = self.tracked[hid[sure]] = True
+        self._move_references(hid, sure)
+
+    def _redetect(self, q: int, cur: Encoding) -> None:
+        """Re-detection: the hidden points of query frame q, matched from it directly over the
+        whole frame (the coarse walk q -> this frame, encoding cur), where that frame's points'
+        matches agree on one motion: a homography (`consensus_homography`) that at least
+        `consensus_share` of them follow within `consensus_tolerance` coarse nodes. A hidden
+        point moves to the fine stage's direct match around where that homography carries it,
+        and is visible there, when the match stays within the tolerance of it, is consistent
+        within `REDETECT_CYCLE` samples, passes `refind_threshold`, looks more like the point
+        than its current position does (classifier), and stands more than `chain_step` samples
+        from that position; chaining then goes on from it."""
+        pts = np.flatnonzero(self.query_t == q)
+        hid = pts[~self.visible[pts]]
+        if not len(hid):
+            return
+        g0, g1 = LazyPair(self.tk.model, self.query_enc[q], cur, self.timer, "re-detection transformer")()
+        start = self.queries[pts, 1:3].astype(np.float32)
+        with self.timer("matching"):
+            match = start + self._flow(g0, g1, start)
+        tol = self.opt.consensus_tolerance * self.tk.model.config.stride / self._work_scale()
+        model, follow = consensus_homography(start, match, tol, seed=self.t)
+        if model is None or follow.mean() < self.opt.consensus_share:
+            return
+        carried = project(model, self.queries[hid, 1:3])
+        on = inside(carried, self.width, self.height)
+        hid, carried = hid[on], carried[on]
+        if not len(hid):
+            return
+        xy, fb = self._fine(hid, carried, chained=False)
+        step = self._sample_px()
+        sure = (fb <= REDETECT_CYCLE * step) & inside(xy, self.width, self.height) \
+            & (np.linalg.norm(xy - carried, axis=1) <= tol) \
+            & (np.linalg.norm(xy - self.xy[hid], axis=1) > self.opt.chain_step * step)
+        if self.tk.classifier is not None and sure.any():
+            with self.timer("visibility"):
+                prob = self._classify(hid, xy)
+                sure &= (prob >= self.opt.refind_threshold) & (prob > self._classify(hid, self.xy[hid]))
+        found = hid[sure]
+        self.xy[found], self.velocity[found], self.anchor_t[found] = xy[sure], 0.0, -1
+        self.visible[found] = self.tracked[found] = True
         self._move_references(hid, sure)
 
     def _prune_anchors(self) -> None:
