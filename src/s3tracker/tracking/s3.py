@@ -63,7 +63,6 @@ per point:
    chained, and the reported position is that chained track. Re-finding is tried every
    `refind_every` (2) frames per anchor, which halves its cost (a pair transformer pass per
    anchor) at no loss on the validation clips; a point is re-found at most one frame late.
-
 5. Re-detection from the query frame (`redetect_every` (2) frames; 0: off), for points
    judged hidden whatever their support (a point lost for long, e.g. while a fast camera
    took its tissue away and back, stays lost by chaining, as the fine window around its
