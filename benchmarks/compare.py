@@ -8,9 +8,10 @@ Generates the evaluation set if it is not there yet (`s3tracker make-data data/e
 used for training), runs `s3tracker evaluate` for each tracker, prints a Markdown table
 (STIR delta_avg and EPE, TAP-Vid delta_avg, AJ and OA, ms/frame median and P95), and
 draws STIR accuracy against threshold to docs/stir_accuracy.png. `--ablation` runs the
-rows of `ABLATION` instead (s3 with one part switched: re-detection, the guess, milestone reference,
-chained reference's step, the fine stage's low-pass, neighbour support, references, fine
-stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame for each.
+rows of `ABLATION` instead (s3 with one part switched: re-detection, the guess, milestone
+reference, chained reference's step, the fine stage's low-pass, neighbour support,
+references, fine stage, refinement) and prints STIR delta_avg, AJ, OA and ms/frame for
+each.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from s3tracker.eval.metrics import STIR_THRESHOLDS
 ABLATION: list[tuple[str, str, dict]] = [
     ("s3 (default: both references, neighbour support, fine on, refinement off)", "s3", {}),
     ("no re-detection from the query frame", "s3", {"redetect_every": 0}),
+    ("re-detection of hidden points only", "s3", {"redetect_visible": False}),
     ("the neighbours' velocity as the guess", "s3", {"guess": "velocity"}),
     ("a milestone reference every 8 frames", "s3", {"milestone_every": 8}),
     ("the chained reference moved on every frame", "s3", {"chain_step": 0.0}),

@@ -429,10 +429,10 @@ def score(seq: OcclusionSequence, tracks: np.ndarray, visible: np.ndarray, laten
 
 
 def evaluate(seq: OcclusionSequence, trackers: Sequence[str], device: str = "cpu", progress: bool = True,
-             fine_checkpoint: str | None = None) -> list[dict]:
+             fine_checkpoint: str | None = None, s3_options: dict | None = None) -> list[dict]:
     results = []
     for name in trackers:
-        tracker = rt.build_tracker(name, device=device, fine_checkpoint=fine_checkpoint)
+        tracker = rt.build_tracker(name, s3_options, device=device, fine_checkpoint=fine_checkpoint)
         res = tracker.track(seq.frames, seq.queries, progress=progress)
         results.append({"tracker": name, **score(seq, res.tracks, res.visible, res.latency_ms)})
     return results
@@ -510,6 +510,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="passed to trackers that take a device")
     p.add_argument("--fine-checkpoint", help="fine-stage weights for the s3 trackers (default: the packaged ones)")
+    p.add_argument("--s3-options", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="S3Options fields for the s3 trackers, JSON values (redetect_visible=false)")
     p.add_argument("--threads", type=int, default=1, help="CPU threads for torch and OpenCV (0: their defaults)")
     p.add_argument("--out", default="outputs/real_occlusion")
     p.add_argument("--png", default="docs/real_occlusion_frame.png", help="overlay of one frame ('' to skip)")
@@ -523,7 +525,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         seq = load_sequence(Path(args.data), args.clip, args.frames, args.static, args.frame, seed=args.seed,
                             points=args.points, instruments=args.instruments, flicker=args.flicker,
                             noise=args.noise, shadow=args.shadow)
-        results = evaluate(seq, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint)
+        results = evaluate(seq, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint,
+                           s3_options=rt.parse_s3_options(args.s3_options))
     except InputError as exc:
         print(f"real_occlusion: error: {exc}", file=sys.stderr)
         return 2

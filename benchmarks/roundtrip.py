@@ -349,24 +349,43 @@ def score(distances: list[np.ndarray], hidden: list[tuple[int, int]], latencies:
     return out
 
 
-def build_tracker(name: str, **options):
+def build_tracker(name: str, s3_options: dict | None = None, **options):
     """make_tracker(name) with those of `options` (e.g. device, fine_checkpoint; None: the
-    tracker's default) that its constructor takes."""
+    tracker's default) that its constructor takes, and for the s3 trackers the `S3Options`
+    fields `s3_options` (`parse_s3_options`)."""
     given = {k: v for k, v in options.items() if v is not None}
     factory = TRACKERS.get(name)
     target = factory.resolve() if isinstance(factory, LazyFactory) else factory
     takes = inspect.signature(target).parameters if target is not None else {}
-    return make_tracker(name, **{k: v for k, v in given.items() if k in takes})
+    extra = s3_options if s3_options and name.startswith("s3") else {}
+    return make_tracker(name, **{k: v for k, v in given.items() if k in takes}, **extra)
+
+
+def parse_s3_options(items: Sequence[str]) -> dict:
+    """["redetect_visible=false", "chain_step=4"] -> {"redetect_visible": False, "chain_step": 4}
+    (values in JSON; a bare word is a string); `InputError` for an item without "="."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"--s3-options takes KEY=VALUE items, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
 
 
 def evaluate_clips(clips: Sequence[Clip], trackers: Sequence[str], device: str = "cpu",
-                   progress: bool = True, fine_checkpoint: str | None = None) -> list[dict]:
+                   progress: bool = True, fine_checkpoint: str | None = None,
+                   s3_options: dict | None = None) -> list[dict]:
     """Run every tracker on every clip -> one result dict per tracker (pooled + per clip);
-    `device` and `fine_checkpoint` go to the trackers that take them (`build_tracker`)."""
+    `device`, `fine_checkpoint` and `s3_options` go to the trackers that take them
+    (`build_tracker`)."""
     results = []
     bar = tqdm(total=len(clips) * len(trackers), desc="roundtrip", unit="run", disable=not progress)
     for name in trackers:
-        tracker = build_tracker(name, device=device, fine_checkpoint=fine_checkpoint)
+        tracker = build_tracker(name, s3_options, device=device, fine_checkpoint=fine_checkpoint)
         dists, hidden, lats, per_clip = [], [], [], {}
         for clip in clips:
             bar.set_postfix_str(f"{name} on {clip.name}")
@@ -483,6 +502,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0, help="draws the warps' signs, direction and phases")
     p.add_argument("--device", default="cpu", help="passed to trackers that take a device")
     p.add_argument("--fine-checkpoint", help="fine-stage weights for the s3 trackers (default: the packaged ones)")
+    p.add_argument("--s3-options", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="S3Options fields for the s3 trackers, JSON values (redetect_visible=false chain_step=4)")
     p.add_argument("--threads", type=int, default=1, help="CPU threads for torch and OpenCV (0: their defaults)")
     p.add_argument("--out", default="outputs/roundtrip")
     p.add_argument("--plot", default="docs/roundtrip_accuracy.png")
@@ -497,7 +518,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise InputError(f"clip(s) not found: {', '.join(missing)}")
         trackers, machine = prepare(args.trackers, args.threads, args.device)
         clips = load_clips(Path(args.data), args.clips, args.max_frames, args.seed, args.points)
-        results = evaluate_clips(clips, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint)
+        results = evaluate_clips(clips, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint,
+                                 s3_options=parse_s3_options(args.s3_options))
     except InputError as exc:
         print(f"roundtrip: error: {exc}", file=sys.stderr)
         return 2

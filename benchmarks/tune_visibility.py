@@ -9,15 +9,17 @@
 
 Clips are rendered in memory with `render_clip` from the validation seeds (900..), never
 from the evaluation seeds (>= 1000) that the README's table uses, and go through H.264 at
-the quality `make-data` writes each seed at (`disk_crf`, CRF 23-28) as the evaluation clips
-do (`--raw`: not; the defaults until 2026-12-17 were chosen on raw clips). Each row runs the whole
-clip set through one tracker setting and prints TAP-Vid occlusion accuracy (OA), average
-Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a Markdown table. The
-rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each signal alone, no
-rollback (`max_anchors=0`), no re-detection from the query frame (`redetect_every=0`), and the thresholds on either side of the defaults. `--sweep
-fine`: the fine stage's forward-backward threshold, its references (a milestone every 4, 8, 16
-frames; the chained reference moved on every frame or only after 4 or 8 samples of motion,
-against the default 2), the fine stage's low-pass off or doubled, and refinement on/off.
+the quality `make-data` writes each seed at (`disk_crf`, CRF 23-28) as the evaluation
+clips do (`--raw`: not; the defaults until 2026-12-17 were chosen on raw clips). Each row
+runs the whole clip set through one tracker setting and prints TAP-Vid occlusion accuracy
+(OA), average Jaccard (AJ), delta_avg and STIR delta_avg of the end positions, as a
+Markdown table. The rows: `lk` and `s3-novis` (the bars to beat), the `s3` defaults, each
+signal alone, no rollback (`max_anchors=0`), re-detection from the query frame off, on
+every frame, for hidden points only, or with a looser consensus, and the thresholds on
+either side of the defaults. `--sweep fine`: the fine stage's forward-backward threshold,
+its references (a milestone every 4, 8, 16 frames; the chained reference moved on every
+frame or only after 4 or 8 samples of motion, against the default 2), the fine stage's
+low-pass off or doubled, and refinement on/off.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
@@ -57,6 +59,7 @@ SETTINGS: list[tuple[str, str, dict]] = [
     ("re-detection every frame", "s3", {"redetect_every": 1}),
     ("consensus within 0.5 node", "s3", {"consensus_tolerance": 0.5}),
     ("consensus share 0.3", "s3", {"consensus_share": 0.3}),
+    ("re-detection of hidden points only", "s3", {"redetect_visible": False}),
 ]
 
 FINE_SETTINGS: list[tuple[str, str, dict]] = [

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import load_benchmark
+
 LATENCY = Path(__file__).resolve().parents[1] / "benchmarks" / "latency.py"
 
 
@@ -48,7 +50,8 @@ def test_tune_visibility_prints_every_setting():
     assert proc.returncode == 0, proc.stdout + proc.stderr
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| ") and not line.startswith("| setting")]
     labels = [line.split(" | ")[0][2:] for line in rows]
-    assert labels[:3] == ["lk", "s3-novis", "s3 (defaults)"] and "no rollback" in labels and len(labels) == 15
+    expected = [label for label, _, _ in load_benchmark("tune_visibility").SETTINGS]
+    assert labels[:3] == ["lk", "s3-novis", "s3 (defaults)"] and labels == expected
     for line in rows:                 # OA, AJ, delta_avg and STIR delta_avg are fractions
         values = [float(v) for v in line.strip("| ").split(" | ")[1:5]]
         assert all(0.0 <= v <= 1.0 for v in values), line

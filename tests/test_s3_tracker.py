@@ -220,6 +220,28 @@ def test_a_hidden_point_off_its_tissue_is_re_detected_from_its_query_frame():
             assert not session.query_enc
 
 
+def test_a_visible_point_off_the_consensus_is_re_detected_only_with_redetect_visible():
+    """A point knocked off its tissue that is still judged visible (here the checks cannot
+    lose it: no forward-backward limit, no classifier floor) has left the motion its query
+    frame's points agree on: with `redetect_visible` (the default) it is found again where
+    that motion carries it; with re-detection of hidden points only it stays off."""
+    step = 3.0
+    frames = shifting(8, width=640, height=512, step=step)
+    xs, ys = np.meshgrid(np.linspace(120, 520, 4), np.linspace(120, 390, 3))
+    q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1)
+    truth = q[0, 1:] + [step * 7, 0]
+    for redetect_visible in (True, False):
+        session = _trained(redetect_visible=redetect_visible, fine_threshold=float("inf"),
+                           classifier_threshold=0.0).online(q)
+        for t, frame in enumerate(frames):
+            if t == 5:
+                session.xy[0] += [0, 40]
+            xy, visible = session.step(frame)
+            assert visible[0]
+        err = np.linalg.norm(xy[0] - truth)
+        assert (err < 1.0) if redetect_visible else (err > 30), (redetect_visible, err)
+
+
 @pytest.mark.parametrize("options, encodes", [({"guess": "velocity"}, 0), ({"guess": "coarse"}, 8),
                                               ({"guess": "velocity", "fine": False}, 8)])
 def test_the_velocity_guess_needs_no_coarse_encoding(options, encodes, monkeypatch):

@@ -64,18 +64,19 @@ per point:
    `refind_every` (2) frames per anchor, which halves its cost (a pair transformer pass per
    anchor) at no loss on the validation clips; a point is re-found at most one frame late.
 5. Re-detection from the query frame (`redetect_every` (2) frames; 0: off), for points
-   judged hidden whatever their support (a point lost for long, e.g. while a fast camera
-   took its tissue away and back, stays lost by chaining, as the fine window around its
-   guess is +-8 samples): the query frame's points are matched from it to the current
+   that left their tissue whatever their support (a point lost for long, e.g. while a fast
+   camera took its tissue away and back, or one chained onto a look-alike, stays lost by
+   chaining, as the fine window around its guess is +-8 samples): the query frame's points are matched from it to the current
    frame directly by the coarse walk over the whole frame (MFT's delta = infinity, one
    transformer pass per query frame). One match alone is too ambiguous to trust at long
    gaps (look-alikes), so they are used only where most agree on one motion: a homography
    (`tracking.consensus`) that at least `consensus_share` (0.5) of them follow within
-   `consensus_tolerance` (1) coarse node. A hidden point is searched for by the fine
-   stage's direct reference where that homography carries it, and found there (visible,
-   chaining on from it) when the match is consistent within `REDETECT_CYCLE` samples,
-   stays within the tolerance, passes `refind_threshold`, and looks more like the point
-   than its current position does. Nothing is computed while every point is visible.
+   `consensus_tolerance` (1) coarse node. A point judged hidden, or one standing more than
+   the tolerance from where that homography carries it (`redetect_visible`), is searched for
+   by the fine stage's direct reference there, and found there (visible, chaining on from
+   it) when the match is consistent within `REDETECT_CYCLE` samples, stays within the
+   tolerance, passes `refind_threshold`, and looks more like the point than its current
+   position does, to the fine stage's descriptors and to the classifier.
 
 At most `max_anchors` (2) anchor frames are kept (memory and time stay bounded, whatever
 the video's length); when more are needed, the points of the oldest anchor give up
@@ -160,7 +161,10 @@ class S3Options:
     search is centred: "coarse", its neighbours' coarse matches on this frame, or
     "velocity", their moves on the previous one). Rollback (points without support):
     refind_every (frames between re-finding tries per anchor, >= 1), max_anchors (anchor
-    frames kept, >= 0)."""
+    frames kept, >= 0). Re-detection from the query frame: redetect_every (frames between
+    tries; 0: off), consensus_tolerance (coarse nodes), consensus_share (of a query frame's
+    points), redetect_visible (visible points that left the consensus are re-detected too,
+    not only hidden ones)."""
 
     visibility: bool = True
     fine: bool = True
@@ -187,6 +191,7 @@ class S3Options:
     redetect_every: int = 2
     consensus_tolerance: float = 1.0
     consensus_share: float = 0.5
+    redetect_visible: bool = True
 
     def __post_init__(self):
         if self.refind_every < 1 or min(self.max_anchors, self.milestone_every, self.redetect_every) < 0:
@@ -661,18 +666,19 @@ class S3Session(OnlineSession):
         self._move_references(hid, sure)
 
     def _redetect(self, q: int, cur: Encoding) -> None:
-        """Re-detection: the hidden points of query frame q, matched from it directly over the
-        whole frame (the coarse walk q -> this frame, encoding cur), where that frame's points'
+        """Re-detection: the points of query frame q, matched from it directly over the whole
+        frame (the coarse walk q -> this frame, encoding cur), where that frame's points'
         matches agree on one motion: a homography (`consensus_homography`) that at least
-        `consensus_share` of them follow within `consensus_tolerance` coarse nodes. A hidden
-        point moves to the fine stage's direct match around where that homography carries it,
-        and is visible there, when the match stays within the tolerance of it, is consistent
-        within `REDETECT_CYCLE` samples, passes `refind_threshold`, looks more like the point
-        than its current position does (classifier), and stands more than `chain_step` samples
-        from that position; chaining then goes on from it."""
+        `consensus_share` of them follow within `consensus_tolerance` coarse nodes. A point
+        that has left it (hidden, or, with `redetect_visible`, standing more than the tolerance
+        from where it carries the point) moves to the fine stage's direct match around there,
+        and is visible there, when the match stays within the tolerance, is consistent within
+        `REDETECT_CYCLE` samples, stands more than `chain_step` samples from the point's
+        position, and looks more like the point than that position does, to the fine stage
+        (`_query_similarity`) and to the classifier, which it must pass at
+        `refind_threshold`; chaining then goes on from it."""
         pts = np.flatnonzero(self.query_t == q)
-        hid = pts[~self.visible[pts]]
-        if not len(hid):
+        if self.visible[pts].all() and not self.opt.redetect_visible:
             return
         g0, g1 = LazyPair(self.tk.model, self.query_enc[q], cur, self.timer, "re-detection transformer")()
         start = self.queries[pts, 1:3].astype(np.float32)
@@ -682,24 +688,37 @@ class S3Session(OnlineSession):
         model, follow = consensus_homography(start, match, tol, seed=self.t)
         if model is None or follow.mean() < self.opt.consensus_share:
             return
-        carried = project(model, self.queries[hid, 1:3])
-        on = inside(carried, self.width, self.height)
-        hid, carried = hid[on], carried[on]
-        if not len(hid):
+        carried = project(model, start)
+        left = ~self.visible[pts]
+        if self.opt.redetect_visible:
+            left |= np.linalg.norm(carried - self.xy[pts], axis=1) > tol
+        left &= inside(carried, self.width, self.height)
+        idx, carried = pts[left], carried[left]
+        if not len(idx):
             return
-        xy, fb = self._fine(hid, carried, chained=False)
+        xy, fb = self._fine(idx, carried, chained=False)
         step = self._sample_px()
         sure = (fb <= REDETECT_CYCLE * step) & inside(xy, self.width, self.height) \
             & (np.linalg.norm(xy - carried, axis=1) <= tol) \
-            & (np.linalg.norm(xy - self.xy[hid], axis=1) > self.opt.chain_step * step)
+            & (np.linalg.norm(xy - self.xy[idx], axis=1) > self.opt.chain_step * step)
+        if sure.any():
+            with self.timer("fine"):
+                here = self.tk.fine.reference(self.frame, torch.from_numpy(self.xy[idx]).to(self.tk.device))
+            sure &= self._query_similarity(idx, self.new_ref.desc) > self._query_similarity(idx, here.desc)
         if self.tk.classifier is not None and sure.any():
             with self.timer("visibility"):
-                prob = self._classify(hid, xy)
-                sure &= (prob >= self.opt.refind_threshold) & (prob > self._classify(hid, self.xy[hid]))
-        found = hid[sure]
+                prob = self._classify(idx, xy)
+                sure &= (prob >= self.opt.refind_threshold) & (prob > self._classify(idx, self.xy[idx]))
+        found = idx[sure]
         self.xy[found], self.velocity[found], self.anchor_t[found] = xy[sure], 0.0, -1
         self.visible[found] = self.tracked[found] = True
-        self._move_references(hid, sure)
+        self._move_references(idx, sure)
+
+    def _query_similarity(self, idx: np.ndarray, desc: torch.Tensor) -> np.ndarray:
+        """(n,) cosine similarity of fine descriptors desc (n, C) to points idx's (n,) own,
+        read at their query frames."""
+        query = self.qref.select(torch.from_numpy(idx).to(self.tk.device)).desc
+        return (query * desc).sum(1).float().cpu().numpy()
 
     def _prune_anchors(self) -> None:
         """Anchors no point uses are dropped; beyond `max_anchors`, the oldest goes and its
