@@ -29,7 +29,7 @@ from s3tracker.eval.metrics import STIR_THRESHOLDS
 
 
 ABLATION: list[tuple[str, str, dict]] = [
-    ("s3 (default: both references, neighbour support, fine on, refinement off)", "s3", {}),
+    ("s3 (default: both references, neighbour support, re-detection, fine on, refinement off)", "s3", {}),
     ("no re-detection from the query frame", "s3", {"redetect_every": 0}),
     ("re-detection of hidden points only", "s3", {"redetect_visible": False}),
     ("the neighbours' velocity as the guess", "s3", {"guess": "velocity"}),

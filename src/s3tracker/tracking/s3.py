@@ -66,17 +66,18 @@ per point:
 5. Re-detection from the query frame (`redetect_every` (2) frames; 0: off), for points
    that left their tissue whatever their support (a point lost for long, e.g. while a fast
    camera took its tissue away and back, or one chained onto a look-alike, stays lost by
-   chaining, as the fine window around its guess is +-8 samples): the query frame's points are matched from it to the current
-   frame directly by the coarse walk over the whole frame (MFT's delta = infinity, one
-   transformer pass per query frame). One match alone is too ambiguous to trust at long
-   gaps (look-alikes), so they are used only where most agree on one motion: a homography
-   (`tracking.consensus`) that at least `consensus_share` (0.5) of them follow within
-   `consensus_tolerance` (1) coarse node. A point judged hidden, or one standing more than
-   the tolerance from where that homography carries it (`redetect_visible`), is searched for
-   by the fine stage's direct reference there, and found there (visible, chaining on from
-   it) when the match is consistent within `REDETECT_CYCLE` samples, stays within the
-   tolerance, passes `refind_threshold`, and looks more like the point than its current
-   position does, to the fine stage's descriptors and to the classifier.
+   chaining, as the fine window around its guess is +-8 samples): the query frame's points
+   are matched from it to the current frame directly by the coarse walk over the whole
+   frame (MFT's delta = infinity, one transformer pass per query frame). One match alone
+   is too ambiguous to trust at long gaps (look-alikes), so they are used only where most
+   agree on one motion: a homography (`tracking.consensus`) that at least
+   `consensus_share` (0.5) of them follow within `consensus_tolerance` (1) coarse node. A
+   point judged hidden, or one standing more than the tolerance from where that homography
+   carries it (`redetect_visible`), is searched for by the fine stage's direct reference
+   there, and found there (visible, chaining on from it) when the match is consistent
+   within `REDETECT_CYCLE` samples, stays within the tolerance, passes `refind_threshold`,
+   and looks more like the point than its current position does, to the fine stage's
+   descriptors and to the classifier.
 
 At most `max_anchors` (2) anchor frames are kept (memory and time stay bounded, whatever
 the video's length); when more are needed, the points of the oldest anchor give up
