@@ -11,7 +11,7 @@ from s3tracker.errors import InputError
 from s3tracker.model import S3Net
 from s3tracker.model.config import ModelConfig
 from s3tracker.tracking import make_tracker
-from s3tracker.tracking.s3 import S3Options, S3Tracker, default_checkpoint
+from s3tracker.tracking.s3 import S3Options, S3Session, S3Tracker, default_checkpoint
 
 from conftest import texture
 
@@ -218,6 +218,20 @@ def test_a_hidden_point_off_its_tissue_is_re_detected_from_its_query_frame():
         else:
             assert err > 30 and not visible[0], err
             assert not session.query_enc
+
+
+def test_re_detection_serves_one_query_frame_per_try_in_turn(monkeypatch):
+    """Points queried on two frames: each try re-detects from one of them, alternately, so
+    the cost does not grow with the number of query frames."""
+    served = []
+    real = S3Session._redetect
+    monkeypatch.setattr(S3Session, "_redetect", lambda self, q, cur: served.append((self.t, q)) or real(self, q, cur))
+    xs, ys = np.meshgrid(np.linspace(30, 130, 4), np.linspace(30, 100, 2))
+    grid = np.stack([xs.ravel(), ys.ravel()], 1)
+    q = np.concatenate([np.c_[np.zeros(8), grid], np.c_[np.ones(8), grid + 3]])
+    _trained().track(shifting(9, step=1.0), q)
+    assert [t for t, _ in served] == [2, 4, 6, 8]
+    assert [f for _, f in served] == [1, 0, 1, 0]
 
 
 def test_a_visible_point_off_the_consensus_is_re_detected_only_with_redetect_visible():

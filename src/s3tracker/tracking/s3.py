@@ -63,13 +63,14 @@ per point:
    chained, and the reported position is that chained track. Re-finding is tried every
    `refind_every` (2) frames per anchor, which halves its cost (a pair transformer pass per
    anchor) at no loss on the validation clips; a point is re-found at most one frame late.
-5. Re-detection from the query frame (`redetect_every` (2) frames; 0: off), for points
-   that left their tissue whatever their support (a point lost for long, e.g. while a fast
-   camera took its tissue away and back, or one chained onto a look-alike, stays lost by
-   chaining, as the fine window around its guess is +-8 samples): the query frame's points
-   are matched from it to the current frame directly by the coarse walk over the whole
-   frame (MFT's delta = infinity, one transformer pass per query frame). One match alone
-   is too ambiguous to trust at long gaps (look-alikes), so they are used only where most
+5. Re-detection from the query frame (`redetect_every` (2) frames, one query frame per
+   try, in turn, so that its cost does not grow with the number of query frames; 0: off),
+   for points that left their tissue whatever their support (a point lost for long, e.g.
+   while a fast camera took its tissue away and back, or one chained onto a look-alike,
+   stays lost by chaining, as the fine window around its guess is +-8 samples): the query
+   frame's points are matched from it to the current frame directly by the coarse walk
+   over the whole frame (MFT's delta = infinity, one transformer pass). One match alone is
+   too ambiguous to trust at long gaps (look-alikes), so they are used only where most
    agree on one motion: a homography (`tracking.consensus`) that at least
    `consensus_share` (0.5) of them follow within `consensus_tolerance` (1) coarse node. A
    point judged hidden, or one standing more than the tolerance from where that homography
@@ -483,10 +484,10 @@ class S3Session(OnlineSession):
             self._anchor_lost(idx, old, was_visible, visible)
         for a in self._due_anchors():
             self._refind(a, cur, gray)
-        if self.opt.visibility and self.tk.fine is not None and self.opt.redetect_every \
-                and self.t % self.opt.redetect_every == 0:
-            for q in self.query_enc:
-                self._redetect(q, cur)
+        if self.opt.visibility and self.tk.fine is not None and self.query_enc and self.opt.redetect_every \
+                and self.t % self.opt.redetect_every == 0:               # one query frame per try, in turn
+            frames = sorted(self.query_enc)
+            self._redetect(frames[self.t // self.opt.redetect_every % len(frames)], cur)
         self._prune_anchors()
         self.prev, self.prev_gray = cur, gray
 
