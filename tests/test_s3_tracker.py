@@ -195,28 +195,35 @@ def test_the_fine_stage_samples_a_frame_low_passed_where_its_samples_are_sparser
     assert sigma == 0 or np.abs(seen.astype(int) - frame).mean() > 1    # the blur is not a no-op
 
 
+def _knocked_off(tracker: S3Tracker, hide: bool):
+    """A 4x3 grid on a texture shifting 3 px a frame (8 frames, 640x512); point 0 is knocked
+    40 px off its tissue at frame 5 (a slip, say), and judged hidden there if `hide` ->
+    (the session, point 0's end error px, its visibility per frame (T,) bool)."""
+    step = 3.0
+    xs, ys = np.meshgrid(np.linspace(120, 520, 4), np.linspace(120, 390, 3))
+    q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1)
+    session, seen = tracker.online(q), []
+    for t, frame in enumerate(shifting(8, width=640, height=512, step=step)):
+        if t == 5:
+            session.xy[0] += [0, 40]
+            if hide:
+                session.visible[0] = False
+        xy, visible = session.step(frame)
+        seen.append(visible[0])
+    return session, float(np.linalg.norm(xy[0] - (q[0, 1:] + [step * 7, 0]))), np.array(seen)
+
+
 def test_a_hidden_point_off_its_tissue_is_re_detected_from_its_query_frame():
     """Re-detection: the points of a query frame agree on one motion (the texture shifts), so
     a hidden point knocked off its tissue is found again where that motion carries it, and is
     visible there; without re-detection it stays where it was knocked to."""
-    step = 3.0
-    frames = shifting(8, width=640, height=512, step=step)
-    xs, ys = np.meshgrid(np.linspace(120, 520, 4), np.linspace(120, 390, 3))
-    q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1)
-    truth = q[0, 1:] + [step * 7, 0]
     for every in (2, 0):
-        session = _trained(redetect_every=every).online(q)
-        for t, frame in enumerate(frames):
-            if t == 5:                                   # knocked 40 px off, hidden (a slip, say)
-                session.xy[0] += [0, 40]
-                session.visible[0] = False
-            xy, visible = session.step(frame)
-        err = np.linalg.norm(xy[0] - truth)
+        session, err, seen = _knocked_off(_trained(redetect_every=every), hide=True)
         if every:
-            assert err < 1.0 and visible[0], err
+            assert err < 1.0 and seen[-1], err
             assert len(session.query_enc) == 1
         else:
-            assert err > 30 and not visible[0], err
+            assert err > 30 and not seen[-1], err
             assert not session.query_enc
 
 
@@ -239,20 +246,10 @@ def test_a_visible_point_off_the_consensus_is_re_detected_only_with_redetect_vis
     lose it: no forward-backward limit, no classifier floor) has left the motion its query
     frame's points agree on: with `redetect_visible` (the default) it is found again where
     that motion carries it; with re-detection of hidden points only it stays off."""
-    step = 3.0
-    frames = shifting(8, width=640, height=512, step=step)
-    xs, ys = np.meshgrid(np.linspace(120, 520, 4), np.linspace(120, 390, 3))
-    q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1)
-    truth = q[0, 1:] + [step * 7, 0]
     for redetect_visible in (True, False):
-        session = _trained(redetect_visible=redetect_visible, fine_threshold=float("inf"),
-                           classifier_threshold=0.0).online(q)
-        for t, frame in enumerate(frames):
-            if t == 5:
-                session.xy[0] += [0, 40]
-            xy, visible = session.step(frame)
-            assert visible[0]
-        err = np.linalg.norm(xy[0] - truth)
+        tracker = _trained(redetect_visible=redetect_visible, fine_threshold=float("inf"), classifier_threshold=0.0)
+        _, err, seen = _knocked_off(tracker, hide=False)
+        assert seen.all()
         assert (err < 1.0) if redetect_visible else (err > 30), (redetect_visible, err)
 
 

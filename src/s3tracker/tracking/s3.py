@@ -662,10 +662,15 @@ class S3Session(OnlineSession):
         enc, a_gray = self.anchors[a]
         pair = LazyPair(self.tk.model, enc, cur, self.timer, "rollback transformer")
         a_new, a_ok, a_prob = self._match(pair, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
-        sure = a_ok & (a_prob >= self.opt.refind_threshold)
-        self.xy[hid[sure]], self.anchor_t[hid[sure]] = a_new[sure], -1
-        self.visible[hid[sure]] = self.tracked[hid[sure]] = True
-        self._move_references(hid, sure)
+        self._found(hid, a_ok & (a_prob >= self.opt.refind_threshold), a_new)
+
+    def _found(self, idx: np.ndarray, sure: np.ndarray, xy: np.ndarray) -> None:
+        """Points idx[sure] (sure (n,) bool) are found at xy[sure] (xy (n, 2) px): visible
+        there, off their anchors, chaining on from there (idx: the last `_fine` call's points,
+        whose references `_move_references` takes)."""
+        self.xy[idx[sure]], self.anchor_t[idx[sure]] = xy[sure], -1
+        self.visible[idx[sure]] = self.tracked[idx[sure]] = True
+        self._move_references(idx, sure)
 
     def _redetect(self, q: int, cur: Encoding) -> None:
         """Re-detection: the points of query frame q, matched from it directly over the whole
@@ -711,10 +716,8 @@ class S3Session(OnlineSession):
             with self.timer("visibility"):
                 prob = self._classify(idx, xy)
                 sure &= (prob >= self.opt.refind_threshold) & (prob > self._classify(idx, self.xy[idx]))
-        found = idx[sure]
-        self.xy[found], self.velocity[found], self.anchor_t[found] = xy[sure], 0.0, -1
-        self.visible[found] = self.tracked[found] = True
-        self._move_references(idx, sure)
+        self.velocity[idx[sure]] = 0.0
+        self._found(idx, sure, xy)
 
     def _query_similarity(self, idx: np.ndarray, desc: torch.Tensor) -> np.ndarray:
         """(n,) cosine similarity of fine descriptors desc (n, C) to points idx's (n,) own,
