@@ -13,6 +13,9 @@ from s3tracker.data.video import VideoWriter
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+HANG_S = 1800
+"""The limit on a subprocess a test runs (a CLI command, a benchmark at a tiny size): a guard
+against a hang, not a speed test; a machine whose cores are busy elsewhere may be ten times slower."""
 
 
 def load_benchmark(name: str) -> ModuleType:

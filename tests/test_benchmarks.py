@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import load_benchmark
+from conftest import HANG_S, load_benchmark
 
 LATENCY = Path(__file__).resolve().parents[1] / "benchmarks" / "latency.py"
 
@@ -18,7 +18,7 @@ def test_latency_json_rows(tmp_path: Path):
     proc = subprocess.run(
         [sys.executable, str(LATENCY), "--size", "160x128", "--frames", "8", "--warmup", "2",
          "--trackers", "lk", "dis", "--threads", "1", "--json", str(out)],
-        capture_output=True, text=True, timeout=120)
+        capture_output=True, text=True, timeout=HANG_S)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "| lk | cpu | 160x128 | 32 |" in proc.stdout          # the Markdown table
     report = json.loads(out.read_text())
@@ -46,7 +46,7 @@ def test_latency_json_rows(tmp_path: Path):
 def test_tune_visibility_prints_every_setting():
     tune = LATENCY.with_name("tune_visibility.py")
     proc = subprocess.run([sys.executable, str(tune), "--clips", "1", "--frames", "5", "--points", "6",
-                           "--size", "160x128"], capture_output=True, text=True, timeout=300)
+                           "--size", "160x128"], capture_output=True, text=True, timeout=HANG_S)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| ") and not line.startswith("| setting")]
     labels = [line.split(" | ")[0][2:] for line in rows]
@@ -60,14 +60,14 @@ def test_tune_visibility_prints_every_setting():
 def test_tune_visibility_runs_only_the_rows_asked_for_on_the_seeds_asked_for():
     tune = LATENCY.with_name("tune_visibility.py")
     base = [sys.executable, str(tune), "--clips", "1", "--frames", "4", "--points", "4", "--size", "96x80"]
-    proc = subprocess.run(base + ["--first", "906", "--only", "lk"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(base + ["--first", "906", "--only", "lk"], capture_output=True, text=True, timeout=HANG_S)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "seeds 906-906" in proc.stdout
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| ") and not line.startswith("| setting")]
     assert [line.split(" | ")[0] for line in rows] == ["| lk"]
     proc = subprocess.run(base + ["--only", "lk", "--without", "specular", "smoke"], capture_output=True, text=True,
-                          timeout=300)
+                          timeout=HANG_S)
     assert proc.returncode == 0 and "without: specular, smoke" in proc.stdout, proc.stdout + proc.stderr
     for bad in (["--only", "no such row"], ["--first", "999", "--clips", "2"], ["--without", "rain"]):
-        proc = subprocess.run(base + bad, capture_output=True, text=True, timeout=300)
+        proc = subprocess.run(base + bad, capture_output=True, text=True, timeout=HANG_S)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr

@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import HANG_S
 from s3tracker.cli import main
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "s3tracker", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "s3tracker", *args], capture_output=True, text=True, timeout=HANG_S)
 
 
 def test_track_writes_npz_and_overlay(moving_video, tmp_path):
@@ -104,16 +105,18 @@ def test_help_on_every_subcommand():
 def _modules_after(code: str) -> set[str]:
     """The modules a fresh interpreter has loaded after running `code`."""
     proc = subprocess.run([sys.executable, "-c", code + "\nimport sys; print('\\nmodules:', *sorted(sys.modules))"],
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=HANG_S)
     assert proc.returncode == 0, proc.stderr
     return set(proc.stdout.rsplit("\nmodules:", 1)[1].split())
 
 
 def test_help_and_lk_tracking_do_not_import_torch(moving_video, tmp_path):
-    loaded = _modules_after("from s3tracker.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass")
+    loaded = _modules_after("from conftest import HANG_S
+from s3tracker.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass")
     assert "s3tracker.cli" in loaded and "torch" not in loaded
     out = tmp_path / "t.npz"
-    loaded = _modules_after(f"from s3tracker.cli import main\nassert main(['track', {str(moving_video)!r}, '--grid', "
+    loaded = _modules_after(f"from conftest import HANG_S
+from s3tracker.cli import main\nassert main(['track', {str(moving_video)!r}, '--grid', "
                             f"'2', '--tracker', 'lk', '--output', {str(out)!r}]) == 0")
     assert out.is_file() and "s3tracker.tracking.classical" in loaded and "torch" not in loaded
 

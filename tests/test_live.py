@@ -1,5 +1,5 @@
 """Live sources: real MPEG-TS streams over TCP and UDP on 127.0.0.1 (never another address),
-a pipe on standard input, an abrupt server stop, garbage bytes, a frame size change, SIGTERM
+a pipe on standard input, an abrupt server stop, a packet lost mid-frame, a frame size change, SIGTERM
 mid-stream, realtime dropping, limits, and grids confined to the field of view.
 
 Every server is a Python thread on the loopback interface that stops by itself after its
@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import texture, write_moving_video
+from conftest import HANG_S, texture, write_moving_video
 from s3tracker import open_source
 from s3tracker.cli import main
 from s3tracker.data.fov import FieldOfView, auto_fov, grid_in_mask
@@ -176,7 +176,7 @@ def _jsonl(path: Path) -> list[dict]:
 def _same_as_file(z, clip: dict, upto: int | None = None) -> int:
     """The live tracks equal tracking the file, frame for frame (the same decoded frames),
     up to the first frame missing from the stream (found from pts_s: a frame lost to a cut
-    or to garbage shifts the count of frames received). Returns how many rows matched."""
+    or to damage shifts the count of frames received). Returns how many rows matched."""
     t, pts = z["t"][:upto], z["pts_s"][:upto]
     assert (t == np.arange(len(t))).all()                  # t counts the frames received
     source_index = np.round((pts - pts[0]) * 25).astype(int)
@@ -242,7 +242,7 @@ def test_pipe_on_standard_input(clip, tmp_path):
     cat = subprocess.Popen(["cat", str(clip["ts"])], stdout=subprocess.PIPE)
     proc = subprocess.run([sys.executable, "-m", "s3tracker", "track", "-", "--grid", "3", "--tracker", "lk",
                            "--output", str(out), "--jsonl", "-"], stdin=cat.stdout, capture_output=True,
-                          text=True, timeout=60, env=ENV)
+                          text=True, timeout=HANG_S, env=ENV)
     cat.stdout.close()
     cat.wait(timeout=10)
     assert proc.returncode == 0, proc.stderr
@@ -266,20 +266,26 @@ def test_abrupt_server_stop_keeps_what_was_tracked(clip, tmp_path):
         assert [r["t"] for r in _jsonl(jl)] == list(z["t"])
 
 
-def test_garbage_bytes_in_the_stream(clip, tmp_path):
-    rng = np.random.default_rng(7)
+def test_a_packet_lost_mid_frame_is_flagged(clip, tmp_path):
+    """One 188-byte transport packet of frame 15's PES lost on the way (as UDP loses them):
+    the demuxer's continuity check sees the gap, so the damage is flagged every time (random
+    bytes, by contrast, may be absorbed by the decoder's resync without a trace)."""
     chunks = list(clip["chunks"])
-    chunks[15] = chunks[15][:200] + rng.integers(0, 256, 3000, dtype=np.uint8).tobytes() + chunks[15][200:]
+    n = len(chunks[15]) // 188
+    assert n >= 3
+    chunks[15] = chunks[15][:188 * (n // 2)] + chunks[15][188 * (n // 2 + 1):]
     server = TcpServer(chunks)
     out, jl = tmp_path / "g.npz", tmp_path / "g.jsonl"
-    with pytest.warns(UserWarning, match="damaged or missing data"):
+    with pytest.warns(UserWarning, match=r"damaged or missing data in the stream \([1-9]\d* corrupt packets"):
         rc = _track(server.url, out, "--jsonl", str(jl), "--timeout", "10")
     assert rc == 0                           # the stream recovered and ended normally
     with np.load(out) as z:
-        assert len(z["t"]) >= FRAMES - 4
-        assert _same_as_file(z, clip, upto=12) == 12       # untouched before the garbage
+        assert len(z["t"]) >= FRAMES - 4 and str(z["end"]) == "end"
+        assert _same_as_file(z, clip, upto=12) == 12       # untouched before the damage
         assert np.isfinite(z["tracks"]).all()
-        assert len(_jsonl(jl)) == len(z["t"])
+        lines = _jsonl(jl)
+        assert [r["t"] for r in lines] == list(z["t"])
+        assert [bool(r["corrupt"]) for r in lines] == list(z["corrupt"])     # the JSONL marks what the npz does
 
 
 def test_frame_size_change_ends_with_a_warning(clip, tmp_path):
@@ -301,12 +307,12 @@ def test_sigterm_mid_stream_writes_every_frame_tracked(clip, tmp_path):
                              "--output", str(out), "--jsonl", str(jl), "--overlay", str(ov)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
     try:
-        deadline = time.time() + 40
+        deadline = time.time() + HANG_S
         while time.time() < deadline and (not jl.exists() or len(jl.read_text().splitlines()) < 8):
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
-        summary, err = proc.communicate(timeout=20)
+        summary, err = proc.communicate(timeout=HANG_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -404,8 +410,8 @@ def test_realtime_drops_frames_instead_of_queueing(clip):
     assert (full.t == np.arange(FRAMES)).all() and full.num_skipped == 0
     assert rt.num_skipped > 10 and rt.drop_rate > 0.25 and (np.diff(rt.t) >= 1).all()
     assert rt.skipped.sum() == rt.num_skipped
-    assert np.percentile(rt.latency_ms, 95) < 300                   # ~ one step plus one frame interval
     assert full.latency_ms[-1] > 800                                 # 40 x 80 ms of work on a 1.6 s stream
+    assert np.percentile(rt.latency_ms, 95) < full.latency_ms[-1] / 3   # bounded: ~ one step plus one frame
     j = int(np.argmax(rt.t >= 5))                                    # a query joins at the first tracked t >= 5
     assert not rt.visible[:j, 1].any() and rt.visible[j, 1] and np.allclose(rt.tracks[j, 1], [50, 30])
     still_in = 40 + 1.5 * rt.t < W - 12                              # point 0 leaves the 96 px frame at t ~ 37
@@ -418,9 +424,7 @@ def test_frames_and_duration_limits(clip, tmp_path):
     with np.load(out) as z:
         assert list(z["t"]) == list(range(10)) and str(z["end"]) == "frames"
         assert _same_as_file(z, clip) == len(z["t"])
-    t0 = time.perf_counter()
     assert _track(str(clip["mp4"]), out, "--pace", "--duration", "0.5") == 0
-    assert time.perf_counter() - t0 < 5
     with np.load(out) as z:
         assert str(z["end"]) == "duration" and 8 <= len(z["t"]) <= 16       # 0.5 s at 25 fps
 
@@ -551,7 +555,7 @@ def test_live_benchmark_end_to_end(tmp_path):
     out = tmp_path / "live.json"
     proc = subprocess.run([sys.executable, str(script), "--trackers", "lk", "--size", "160x128", "--seconds", "1",
                            "--clip-frames", "4", "--grid", "3", "--warmup", "2", "--json", str(out)],
-                          capture_output=True, text=True, timeout=120, env=ENV)
+                          capture_output=True, text=True, timeout=HANG_S, env=ENV)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "| lk |" in proc.stdout
     (row,) = json.loads(out.read_text())["rows"]

@@ -35,7 +35,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import texture, write_moving_video
+from conftest import HANG_S, texture, write_moving_video
 from s3tracker.cli import main
 from s3tracker.data.queries import MAX_QUERIES
 from s3tracker.data.stir import read_labels_json
@@ -56,7 +56,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+def _cli(*args: str, timeout: float = HANG_S) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "s3tracker", *args], capture_output=True, text=True,
                           timeout=timeout, env=ENV)
 
@@ -502,7 +502,7 @@ def test_sigkill_during_training_then_resume_equals_an_uninterrupted_run(moving_
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         _kill_and_resume(py, n, moving_video, tmp_path / "killed")
-        assert full.wait(timeout=120) == 0, full.stderr.read()[-2000:]
+        assert full.wait(timeout=HANG_S) == 0, full.stderr.read()[-2000:]
     finally:
         if full.poll() is None:
             full.kill()
@@ -520,11 +520,11 @@ def _kill_and_resume(py: list[str], n: int, moving_video: Path, run: Path) -> No
     victim = subprocess.Popen(py + _train_args(moving_video, run, n), env=ENV,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = run / "checkpoint.safetensors"
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + HANG_S
     try:
         while _saved_step(ckpt) < 2:
             assert victim.poll() is None, f"training ended (status {victim.returncode}) before it was killed"
-            assert time.monotonic() < deadline, "no checkpoint at step >= 2 within 90 s"
+            assert time.monotonic() < deadline, f"no checkpoint at step >= 2 within {HANG_S} s"
             time.sleep(0.01)
         victim.send_signal(signal.SIGKILL)
         victim.wait(timeout=30)
@@ -832,7 +832,7 @@ def test_tracks_are_bitwise_repeatable(moving_video, tiny_checkpoint, tmp_path):
                                    "--output", str(tmp_path / f"{name}{i}.npz"), *extra], env=ENV,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for i in range(2)]
         for p in procs:
-            assert p.wait(timeout=120) == 0, p.stderr.read()
+            assert p.wait(timeout=HANG_S) == 0, p.stderr.read()
         a, b = (np.load(tmp_path / f"{name}{i}.npz") for i in range(2))
         for key in ("tracks", "visible", "queries"):
             assert a[key].tobytes() == b[key].tobytes(), (name, key)

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import HANG_S
 from s3tracker.cli import main
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import read_checkpoint
@@ -63,7 +64,7 @@ def test_ddp_two_cpu_processes(moving_video, tmp_path):
     cmd = [torchrun, "--nproc_per_node=2", "--master_port=29517", "-m", "s3tracker", "train",
            "--data", str(moving_video), "--out", str(tmp_path / "ddp"), "--steps", "2", "--batch-size", "1",
            "--size", "80x64", "--val-every", "0", "--checkpoint-every", "1", "--device", "cpu"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=HANG_S, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     _, _, _, meta = read_checkpoint(tmp_path / "ddp" / "checkpoint.safetensors")
     assert meta["step"] == 2
