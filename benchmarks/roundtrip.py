@@ -46,7 +46,28 @@ frame (they are all visible by construction); ms/frame = median of the per-frame
 pooled over clips, the first 2 frames of each clip left out. The zero tracker is the
 control: its d is the warp's displacement.
 
-Outputs: a Markdown table on stdout (also `--out`/table.md), `--out`/roundtrip.json
+Visibility over the whole round trip, from the tracker's visible (S, N) and the ground
+truth at every sequence frame, gt (S, N, 2) with gt[s] = W_s(q) = `Warp.forward(q, a_s)`
+(`gt_tracks`; gt[0] = q, gt[S-1] = gt_end). "Inside" is `s3tracker.tracking.inside`, the
+same test as "hidden at end": 0 <= x <= W-1 and 0 <= y <= H-1, no margin (the queries keep
+a max(4, 16u) px margin at every s, step 4, so every point is inside at every frame here).
+- "hidden all" (`hidden_all`) = (number of (s, n) with s >= 1, gt[s, n] inside the frame
+  and visible[s, n] False) / (number of (s, n) with s >= 1 and gt[s, n] inside): the share
+  of point-frames after the query frame that the tracker calls hidden while the point is in
+  view (all of them are visible by construction). Per clip, and pooled by summing both
+  counts over clips (so a clip weighs by its point-frames, (S-1) N).
+- "palindrome" (`palindrome_disagreement`) = share of the (n, s) pairs, 1 <= s < (S-1)/2
+  (each mirrored pair once; the query frame s = 0 and the turn frame s = (S-1)/2 left out),
+  with visible[s, n] != visible[S-1-s, n]. Frames s and S-1-s show the same clip frame
+  (f(s) = f(S-1-s)) under different warp strengths (a_s != a_{S-1-s}, so the positions
+  differ), so a visibility decision driven by the content should agree: (S-3)/2 * N pairs
+  per clip, pooled by summing the counts; "–" (NaN) where there are none (S = 3).
+JSON keys per tracker and per clip: "hidden_at_end", "hidden_all" and
+"hidden_all_counts" [hidden, inside], "palindrome_disagreement" and "palindrome_counts"
+[disagreeing, pairs].
+
+Outputs: Markdown tables on stdout (pooled; per clip δavg / EPE; per clip hidden at end /
+hidden all / palindrome; also `--out`/table.md), `--out`/roundtrip.json
 (config, per-clip ground-truth statistics, per tracker per clip and pooled metrics), and
 accuracy against threshold drawn to `--plot` (docs/roundtrip_accuracy.png).
 """
@@ -339,11 +360,48 @@ def hidden_counts(clip: Clip, visible: np.ndarray) -> tuple[int, int]:
     return int(np.sum(~visible[-1].astype(bool) & ins)), int(np.sum(ins))
 
 
-def score(distances: list[np.ndarray], hidden: list[tuple[int, int]], latencies: list[np.ndarray]) -> dict:
-    """Pool one tracker's clips: acc, delta_avg, epe (stir_summary), hidden share, ms/frame."""
+def gt_tracks(clip: Clip) -> np.ndarray:
+    """The ground truth at every sequence frame, (S, N, 2): gt[s] = W_s(q) at a_s = s / (S-1)."""
+    q = clip.queries[:, 1:]
+    return np.stack([clip.warp.forward(q, float(a_s)).reshape(-1, 2) for a_s in strengths(len(clip.frames))])
+
+
+def hidden_all_counts(visible: np.ndarray, gt: np.ndarray, width: int, height: int) -> tuple[int, int]:
+    """Point-frames after the query frame: (called hidden while inside the frame, inside the
+    frame), from visible (S, N) and the ground truth gt (S, N, 2); frame s = 0 is left out
+    and "inside" is `inside` (no margin)."""
+    visible, gt = np.asarray(visible).astype(bool), np.asarray(gt, dtype=np.float64)
+    if visible.shape != gt.shape[:2]:
+        raise ValueError(f"visible {visible.shape} and gt {gt.shape} disagree")
+    ins = inside(gt[1:].reshape(-1, 2), width, height).reshape(visible[1:].shape)
+    return int(np.sum(~visible[1:] & ins)), int(np.sum(ins))
+
+
+def palindrome_counts(visible: np.ndarray) -> tuple[int, int]:
+    """(pairs whose visibility disagrees, pairs) over the mirrored pairs (s, S-1-s) of every
+    point, 1 <= s < (S-1)/2, from visible (S, N)."""
+    visible = np.asarray(visible).astype(bool)
+    s = np.arange(1, (len(visible) + 1) // 2)
+    s = s[s < (len(visible) - 1) / 2]
+    pairs = visible[s] != visible[len(visible) - 1 - s]
+    return int(pairs.sum()), int(pairs.size)
+
+
+def _share(counts: Sequence[tuple[int, int]]) -> float:
+    part, whole = (sum(v) for v in zip(*counts)) if counts else (0, 0)
+    return part / whole if whole else float("nan")
+
+
+def score(distances: list[np.ndarray], hidden: list[tuple[int, int]], latencies: list[np.ndarray],
+          hidden_all: Sequence[tuple[int, int]] = (), palindrome: Sequence[tuple[int, int]] = ()) -> dict:
+    """Pool one tracker's clips: acc, delta_avg, epe (stir_summary), hidden shares (at the
+    end, over every frame), the palindrome disagreement (counts summed over clips), ms/frame."""
     out = stir_summary(distances, thresholds=THRESHOLDS)
-    n_hidden, n_inside = (sum(v) for v in zip(*hidden)) if hidden else (0, 0)
-    out["hidden_at_end"] = n_hidden / n_inside if n_inside else float("nan")
+    out["hidden_at_end"] = _share(hidden)
+    out["hidden_all"] = _share(hidden_all)
+    out["hidden_all_counts"] = [sum(v) for v in zip(*hidden_all)] if hidden_all else [0, 0]
+    out["palindrome_disagreement"] = _share(palindrome)
+    out["palindrome_counts"] = [sum(v) for v in zip(*palindrome)] if palindrome else [0, 0]
     pooled = [lat[LATENCY_WARMUP:] if len(lat) > LATENCY_WARMUP else lat for lat in latencies]
     out["latency_ms"] = latency_summary(np.concatenate(pooled) if pooled else np.zeros(0), warmup=0)
     return out
@@ -382,21 +440,25 @@ def evaluate_clips(clips: Sequence[Clip], trackers: Sequence[str], device: str =
     """Run every tracker on every clip -> one result dict per tracker (pooled + per clip);
     `device`, `fine_checkpoint` and `s3_options` go to the trackers that take them
     (`build_tracker`)."""
-    results = []
+    results, gts = [], [gt_tracks(clip) for clip in clips]
     bar = tqdm(total=len(clips) * len(trackers), desc="roundtrip", unit="run", disable=not progress)
     for name in trackers:
         tracker = build_tracker(name, s3_options, device=device, fine_checkpoint=fine_checkpoint)
-        dists, hidden, lats, per_clip = [], [], [], {}
-        for clip in clips:
+        dists, hidden, lats, hidden_all, palindrome, per_clip = [], [], [], [], [], {}
+        for clip, gt in zip(clips, gts):
             bar.set_postfix_str(f"{name} on {clip.name}")
             res = tracker.track(clip.frames, clip.queries, progress=progress)
             d, h = end_distances(clip, res.tracks), hidden_counts(clip, res.visible)
+            ha, pal = hidden_all_counts(res.visible, gt, clip.width, clip.height), palindrome_counts(res.visible)
             dists.append(d)
             hidden.append(h)
             lats.append(res.latency_ms)
-            per_clip[clip.name] = {**score([d], [h], [res.latency_ms]), "distances_px640": d.round(3).tolist()}
+            hidden_all.append(ha)
+            palindrome.append(pal)
+            per_clip[clip.name] = {**score([d], [h], [res.latency_ms], [ha], [pal]),
+                                   "distances_px640": d.round(3).tolist()}
             bar.update()
-        results.append({"tracker": name, **score(dists, hidden, lats), "clips": per_clip})
+        results.append({"tracker": name, **score(dists, hidden, lats, hidden_all, palindrome), "clips": per_clip})
     bar.close()
     return results
 
@@ -408,12 +470,13 @@ def _fmt(v: float, spec: str = "{:.3f}") -> str:
 
 def table(results: list[dict]) -> str:
     head = " | ".join(f"δ{t}" for t in THRESHOLDS)
-    rows = [f"| tracker | {head} | δavg | EPE (px) | hidden at end | ms/frame median |",
-            "|---|" + "---|" * (len(THRESHOLDS) + 4)]
+    rows = [f"| tracker | {head} | δavg | EPE (px) | hidden at end | hidden all | palindrome | ms/frame median |",
+            "|---|" + "---|" * (len(THRESHOLDS) + 6)]
     for r in results:
         acc = " | ".join(_fmt(r["acc"][str(t)]) for t in THRESHOLDS)
         rows.append(f"| {r['tracker']} | {acc} | {_fmt(r['delta_avg'])} | {_fmt(r['epe'], '{:.2f}')} "
-                    f"| {_fmt(r['hidden_at_end'])} | {_fmt(r['latency_ms']['median'], '{:.1f}')} |")
+                    f"| {_fmt(r['hidden_at_end'])} | {_fmt(r['hidden_all'])} | {_fmt(r['palindrome_disagreement'])} "
+                    f"| {_fmt(r['latency_ms']['median'], '{:.1f}')} |")
     return "\n".join(rows)
 
 
@@ -425,6 +488,24 @@ def clip_table(results: list[dict], clips: Sequence[Clip]) -> str:
                  for c in clips]
         rows.append(f"| {r['tracker']} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
+
+
+def clip_visibility_table(results: list[dict], clips: Sequence[Clip]) -> str:
+    """Per clip: hidden at end / hidden all / palindrome disagreement (the module docstring)."""
+    rows = ["| tracker | " + " | ".join(f"{c.name} end / all / palindrome" for c in clips) + " |",
+            "|---|" + "---|" * len(clips)]
+    for r in results:
+        keys = ("hidden_at_end", "hidden_all", "palindrome_disagreement")
+        cells = [" / ".join(_fmt(r["clips"][c.name][k]) for k in keys) for c in clips]
+        rows.append(f"| {r['tracker']} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def report_text(results: list[dict], clips: Sequence[Clip]) -> str:
+    """The Markdown tables: pooled, per clip accuracy, per clip visibility."""
+    return (table(results) + "\n\nPer clip (δavg / EPE px at 640 width):\n\n" + clip_table(results, clips)
+            + "\n\nPer clip, share called hidden (at the last frame / over every frame after the query"
+              " frame, while inside) / palindrome disagreement:\n\n" + clip_visibility_table(results, clips))
 
 
 def plot(results: list[dict], path: Path) -> None:
@@ -525,7 +606,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     report = {"config": vars(args), "trackers": trackers, "machine": machine,
               "thresholds_px640": list(THRESHOLDS), "clips": {c.name: c.info for c in clips}, "results": results}
-    text = table(results) + "\n\nPer clip (δavg / EPE px at 640 width):\n\n" + clip_table(results, clips)
+    text = report_text(results, clips)
     out = save_report(Path(args.out), "roundtrip.json", report, text)
     steps = ", ".join(f"{c.name} {c.info['size']} {c.info['steps']} frames {c.info['points']} pts "
                       f"(GT moves {c.info['gt_displacement_px640']['mean']:.1f} px mean)" for c in clips)

@@ -78,6 +78,59 @@ def test_ground_truth_end_shows_the_query_content(clip):
         assert np.abs(a - b).mean() < 3.0
 
 
+def test_ground_truth_tracks_run_from_the_query_to_the_end(clip):
+    gt = rt.gt_tracks(clip)
+    assert gt.shape == (len(clip.frames), len(clip.queries), 2)
+    np.testing.assert_allclose(gt[0], clip.queries[:, 1:], atol=1e-9)
+    np.testing.assert_allclose(gt[-1], clip.gt_end, atol=1e-9)
+    src, _ = clip.warp.backward(gt[5], float(rt.strengths(len(clip.frames))[5]), jacobian=False)
+    np.testing.assert_allclose(src, clip.queries[:, 1:], atol=1e-6)        # B_s(W_s(q)) = q mid-sequence
+
+
+def test_hidden_all_counts_point_frames_inside_after_the_query_frame():
+    # S = 5 frames, N = 3 points in a 10 x 8 frame (inside: 0 <= x <= 9, 0 <= y <= 7)
+    gt = np.full((5, 3, 2), 4.0)
+    gt[2, 1] = (-0.5, 4.0)                     # point 1 is left of the frame at s = 2
+    gt[3, 1] = (4.0, 7.5)                      # and below it at s = 3
+    gt[4, 2] = (9.0, 7.0)                      # point 2 on the last pixel centre: still inside
+    visible = np.ones((5, 3), bool)
+    visible[0] = False                         # the query frame does not count
+    visible[2, 1] = visible[3, 1] = False      # hidden while outside: not counted
+    visible[1, 0] = visible[4, 0] = False      # hidden while inside: counted (2)
+    visible[4, 2] = False                      # (3)
+    assert rt.hidden_all_counts(visible, gt, 10, 8) == (3, 4 * 3 - 2)
+    assert rt.hidden_all_counts(np.ones((5, 3), bool), gt, 10, 8) == (0, 10)
+    assert rt.hidden_all_counts(np.zeros((1, 3), bool), gt[:1], 10, 8) == (0, 0)   # only the query frame
+    with pytest.raises(ValueError):
+        rt.hidden_all_counts(visible[:4], gt, 10, 8)
+
+
+def test_palindrome_counts_mirrored_pairs_once_without_query_and_turn():
+    # S = 7 (m = 3): the pairs are (1, 5) and (2, 4); s = 0 / 6 and the turn s = 3 are left out
+    visible = np.ones((7, 2), bool)
+    visible[0, :] = False                      # the query frame against the last: not a pair
+    visible[3, 1] = False                      # the turn frame: not a pair
+    assert rt.palindrome_counts(visible) == (0, 4)
+    visible[1, 0] = False                      # (1, 5) disagree for point 0
+    visible[4, 1] = False                      # (2, 4) disagree for point 1
+    visible[2, 0] = visible[4, 0] = False      # (2, 4) both hidden for point 0: they agree
+    assert rt.palindrome_counts(visible) == (2, 4)
+    assert rt.palindrome_counts(np.ones((3, 5), bool)) == (0, 0)         # S = 3: no pair
+    order = rt.round_trip_indices(np.arange(4))                          # and the pairs show one clip frame
+    assert all(order[s] == order[len(order) - 1 - s] for s in range(1, (len(order) - 1) // 2))
+
+
+def test_score_pools_the_visibility_counts_over_clips():
+    d = [np.zeros(4), np.zeros(2)]
+    lat = [np.ones(5), np.ones(5)]
+    out = rt.score(d, [(1, 4), (0, 2)], lat, hidden_all=[(3, 10), (1, 30)], palindrome=[(1, 4), (0, 0)])
+    assert out["hidden_at_end"] == pytest.approx(1 / 6)
+    assert out["hidden_all"] == pytest.approx(4 / 40) and out["hidden_all_counts"] == [4, 40]
+    assert out["palindrome_disagreement"] == pytest.approx(1 / 4) and out["palindrome_counts"] == [1, 4]
+    single = rt.score(d[1:], [(0, 2)], lat[1:], hidden_all=[(1, 30)], palindrome=[(0, 0)])
+    assert np.isnan(single["palindrome_disagreement"]) and single["hidden_all"] == pytest.approx(1 / 30)
+
+
 def test_zero_scores_worse_than_lk(clip):
     zero, lk = rt.evaluate_clips([clip], ["zero", "lk"], progress=False)
     disp = np.linalg.norm(clip.gt_end - clip.queries[:, 1:], axis=1) * 640 / clip.width
@@ -89,6 +142,18 @@ def test_zero_scores_worse_than_lk(clip):
     assert zero["hidden_at_end"] == 0.0
     assert lk["delta_avg"] > zero["delta_avg"] + 0.3 and lk["epe"] < zero["epe"] / 2
     assert "| lk |" in rt.table([zero, lk])
+    n, steps = len(clip.queries), len(clip.frames)
+    for r in (zero, lk):
+        for scope in (r, r["clips"]["synthetic"]):
+            assert 0.0 <= scope["hidden_all"] <= 1.0 and 0.0 <= scope["palindrome_disagreement"] <= 1.0
+            assert scope["hidden_all_counts"][1] == (steps - 1) * n             # every point inside every frame
+            assert scope["palindrome_counts"][1] == (steps - 3) // 2 * n
+    assert zero["hidden_all"] == 0.0 and zero["palindrome_disagreement"] == 0.0
+    head = rt.table([zero, lk]).splitlines()[0]
+    assert "hidden at end | hidden all | palindrome |" in head
+    assert all(len(row.split("|")) == len(head.split("|")) for row in rt.table([zero, lk]).splitlines())
+    text = rt.report_text([zero, lk], [clip])
+    assert "synthetic end / all / palindrome" in text and "| zero | 0.000 / 0.000 / 0.000 |" in text
 
 
 def test_main_reports_missing_data(tmp_path: Path, capsys):
@@ -105,6 +170,11 @@ def test_main_on_a_real_clip(shared_data: Path, tmp_path: Path):
     assert report["clips"]["surgt_left"]["size"] == "1280x1024" and report["clips"]["surgt_left"]["steps"] == 5
     zero = report["results"][0]
     assert zero["tracker"] == "zero" and zero["n_points"] == 16 and zero["acc"]["2"] < 0.5
+    assert zero["hidden_all"] == 0.0 and zero["hidden_all_counts"] == [0, 4 * 16]
+    assert zero["palindrome_disagreement"] == 0.0 and zero["palindrome_counts"] == [0, 16]   # S = 5: pair (1, 3)
+    assert zero["clips"]["surgt_left"]["hidden_all_counts"] == [0, 64]
+    table_md = (out / "table.md").read_text()
+    assert "| hidden at end | hidden all | palindrome |" in table_md and "surgt_left end / all / palindrome" in table_md
 
 
 def test_fine_checkpoint_reaches_the_s3_trackers_only(tmp_path: Path):
