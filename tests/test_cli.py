@@ -111,12 +111,10 @@ def _modules_after(code: str) -> set[str]:
 
 
 def test_help_and_lk_tracking_do_not_import_torch(moving_video, tmp_path):
-    loaded = _modules_after("from conftest import HANG_S
-from s3tracker.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass")
+    loaded = _modules_after("from s3tracker.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass")
     assert "s3tracker.cli" in loaded and "torch" not in loaded
     out = tmp_path / "t.npz"
-    loaded = _modules_after(f"from conftest import HANG_S
-from s3tracker.cli import main\nassert main(['track', {str(moving_video)!r}, '--grid', "
+    loaded = _modules_after(f"from s3tracker.cli import main\nassert main(['track', {str(moving_video)!r}, '--grid', "
                             f"'2', '--tracker', 'lk', '--output', {str(out)!r}]) == 0")
     assert out.is_file() and "s3tracker.tracking.classical" in loaded and "torch" not in loaded
 
