@@ -322,12 +322,16 @@ def build_clip(name: str, forward_frames: np.ndarray, forward: np.ndarray | None
     return Clip(name, frames, queries, gt_end, forward[order], warp, info)
 
 
-def read_forward_frames(path: Path, crop: Crop, max_frames: int) -> tuple[np.ndarray, np.ndarray]:
-    """Decode only the forward half's frames -> ((m+1, H, W, 3) uint8 cropped, indices)."""
+def read_forward_frames(path: Path, crop: Crop, max_frames: int, span: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Decode only the forward half's frames -> ((m+1, H, W, 3) uint8 cropped, indices).
+    `span` < 1: only the clip's frames before round(span (T - 1)) are used (with 0.5, none
+    of the frames `visibility_audit.py` judges, so that a setting can be validated on the
+    clips without touching the audit's frames)."""
     from s3tracker.data.video import open_video
 
     video = open_video(path)
-    forward = forward_indices(len(video), max_frames)
+    usable = len(video) if span >= 1 else int(round(span * (len(video) - 1)))
+    forward = forward_indices(usable, max_frames)
     wanted, kept = set(forward.tolist()), []
     for i, frame in enumerate(video):
         if i in wanted:
@@ -339,11 +343,12 @@ def read_forward_frames(path: Path, crop: Crop, max_frames: int) -> tuple[np.nda
     return np.stack(kept), forward
 
 
-def load_clips(data: Path, names: Sequence[str], max_frames: int, seed: int, points: int) -> list[Clip]:
+def load_clips(data: Path, names: Sequence[str], max_frames: int, seed: int, points: int,
+               span: float = 1.0) -> list[Clip]:
     clips = []
     for name in tqdm(names, desc="build round trips", unit="clip"):
         rel, crop = CLIPS[name]
-        frames, forward = read_forward_frames(data / rel, crop, max_frames)
+        frames, forward = read_forward_frames(data / rel, crop, max_frames, span)
         clips.append(build_clip(name, frames, forward, seed=seed, points=points))
     return clips
 
@@ -580,6 +585,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--clips", nargs="+", default=list(CLIPS), choices=list(CLIPS))
     p.add_argument("--max-frames", type=int, default=60, help="round trip at most this long (0: every frame)")
     p.add_argument("--points", type=int, default=64, help="at most this many queries per clip")
+    p.add_argument("--span", type=float, default=1.0,
+                   help="use each clip's frames before round(SPAN (T-1)) only (0.5: none the visibility audit judges)")
     p.add_argument("--seed", type=int, default=0, help="draws the warps' signs, direction and phases")
     p.add_argument("--device", default="cpu", help="passed to trackers that take a device")
     p.add_argument("--fine-checkpoint", help="fine-stage weights for the s3 trackers (default: the packaged ones)")
@@ -598,7 +605,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if missing:
             raise InputError(f"clip(s) not found: {', '.join(missing)}")
         trackers, machine = prepare(args.trackers, args.threads, args.device)
-        clips = load_clips(Path(args.data), args.clips, args.max_frames, args.seed, args.points)
+        clips = load_clips(Path(args.data), args.clips, args.max_frames, args.seed, args.points, args.span)
         results = evaluate_clips(clips, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint,
                                  s3_options=parse_s3_options(args.s3_options))
     except InputError as exc:
