@@ -28,6 +28,7 @@ def test_track_writes_npz_and_overlay(moving_video, tmp_path):
         assert z["visible"].dtype == bool and z["visible"].shape == (12, 2)
         assert z["queries"].shape == (2, 3) and z["latency_ms"].shape == (12,)
         assert not z["visible"][:3, 1].any() and z["visible"][3, 1]
+        assert z["visible_prob"].dtype == np.float32 and np.array_equal(z["visible_prob"], z["visible"])
         # the texture moves 1.5 px per frame to the right
         assert abs(z["tracks"][-1, 0, 0] - (40 + 1.5 * 11)) < 1.0
     assert ov.stat().st_size > 0

@@ -203,6 +203,8 @@ def test_tcp_stream_tracks_like_the_file(clip, tmp_path):
         assert set(lines[0]) == {"t", "pts_s", "latency_ms", "skipped", "corrupt", "points"}
         pts = np.array([[p[:2] for p in r["points"]] for r in lines])
         assert np.abs(pts - z["tracks"]).max() <= 6e-4
+        assert [[p[2:] for p in r["points"]] for r in lines] == \
+            [[[bool(v), round(float(p), 3)] for v, p in zip(*row)] for row in zip(z["visible"], z["visible_prob"])]
         assert all(r["skipped"] == 0 and r["latency_ms"] >= 0 for r in lines)
     with av.open(str(ov)) as c:
         assert sum(1 for _ in c.decode(video=0)) == FRAMES

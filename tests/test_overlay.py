@@ -50,7 +50,8 @@ def test_overlay_video(tmp_path: Path) -> None:
         x1, y1 = tracks[t, 1].astype(int)
         assert not is_green(frames[t, y1, x1])
         ring = frames[t, y1 - 4:y1 + 5, x1 - 4:x1 + 5].astype(int)
-        assert (ring[..., 0] - ring[..., 1]).max() > 60     # a red ring around it
+        assert (ring[..., 2] - ring[..., 0]).max() > 100    # a cyan ring around it
+        assert ring.sum(-1).min() < 150                     # on a dark rim
         x2, y2 = tracks[t, 2].astype(int)
         if t < qt[2]:
             assert np.abs(frames[t, y2 - 4:y2 + 5, x2 - 4:x2 + 5].astype(int) - 110).max() < 20
@@ -91,3 +92,18 @@ def test_bad_shapes(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
         write_overlay(grey_frames(), tracks[..., 0], visible, tmp_path / "o.mp4", fps=10)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_hidden_points_stand_out_on_pink_tissue(tmp_path: Path) -> None:
+    """The hidden marker takes a colour far from tissue's pinks and reds (the old red ring
+    was hard to see there)."""
+    from s3tracker.tracking.overlay import draw_points
+
+    pink = np.zeros((H, W, 3), np.uint8)
+    pink[:] = (205, 110, 120)
+    tracks, visible, qt = make_tracks()
+    img = draw_points(pink, 0, tracks, visible, qt).astype(int)
+    x1, y1 = tracks[0, 1].astype(int)
+    ring = img[y1 - 5:y1 + 6, x1 - 5:x1 + 6]
+    distance = np.linalg.norm(ring - pink[0, 0].astype(int), axis=-1)
+    assert distance.max() > 200                             # far from the tissue's colour

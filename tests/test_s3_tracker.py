@@ -382,3 +382,39 @@ def test_neighbours_carry_occluded_points_and_they_are_found_again():
     novis, flags = make_tracker("s3-novis").track(frames, q)      # the flag does not move a point
     np.testing.assert_array_equal(tracks, novis)
     assert flags.all() and not visible.all()
+
+
+def _tinted(frames: int = 24, width: int = 160, height: int = 128) -> np.ndarray:
+    """(T, H, W, 3) texture moving right 1 px a frame while its light turns slowly yellow
+    (blue down by half over the clip): a real change of look, no occluder."""
+    big = texture(height + 40, width + 40 + frames + 4, seed=3)
+    out = []
+    for t in range(frames):
+        m = np.float32([[1, 0, t], [0, 1, 0]])
+        f = cv2.warpAffine(big, m, (big.shape[1], big.shape[0]))[20:20 + height, 20:20 + width].astype(np.float32)
+        f[..., 2] *= 1 - 0.5 * t / (frames - 1)
+        out.append(f.astype(np.uint8))
+    return np.stack(out)
+
+
+def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_appearance():
+    frames = _tinted()
+    q = np.array([[0, x, y] for x in (40, 80, 110) for y in (40, 64, 90)], np.float64)
+    old = _trained(recent_appearance=False).track(frames, q)
+    new = _trained().track(frames, q)
+    assert old.visible[-1].mean() <= 0.2                  # the query patch alone: the tint reads as hidden
+    assert new.visible[-1].mean() >= 0.5                   # the last sure look follows the tint
+    assert np.array_equal(old.tracks[:2], new.tracks[:2])
+
+
+def test_visible_prob_is_reported_and_agrees_with_the_flags():
+    frames = shifting(8, step=2.0)
+    q = np.array([[0, 50, 50], [0, 80, 64], [3, 100, 80]], np.float64)
+    res = _trained().track(frames, q)
+    prob = res.visible_prob
+    assert prob.shape == (8, 3) and prob.dtype == np.float32
+    assert ((prob >= 0) & (prob <= 1)).all()
+    assert (prob[:3, 2] == 0).all() and prob[3, 2] == 1.0 and prob[0, :2].tolist() == [1.0, 1.0]
+    assert (prob[res.visible] >= S3Options().classifier_threshold).all()    # visible -> at least the bar
+    lk = make_tracker("lk").track(frames, q)
+    assert np.array_equal(lk.visible_prob, lk.visible.astype(np.float32))   # no classifier: the flag

@@ -117,9 +117,12 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise InputError(f"query {k} has t = {queries[k, 0]:g}, but only {len(result.tracks)} frames of "
                          f"{args.video} could be decoded")
     if fov is not None:            # points outside the field of view count as hidden
-        result.visible &= fov.contains(result.tracks)
+        inside_fov = fov.contains(result.tracks)
+        result.visible &= inside_fov
+        result.visible_prob[~inside_fov] = 0.0
     with atomic_output(args.output) as tmp, open(tmp, "wb") as f:
-        np.savez(f, tracks=result.tracks, visible=result.visible, queries=queries.astype(np.float32),
+        np.savez(f, tracks=result.tracks, visible=result.visible, visible_prob=result.visible_prob,
+                 queries=queries.astype(np.float32),
                  latency_ms=result.latency_ms, t=np.arange(len(result.tracks), dtype=np.int64))
     print(f"tracks: {args.output}  ({len(queries)} points, {len(result.tracks)} frames, "
           f"median {np.median(result.latency_ms):.1f} ms/frame)")
@@ -200,10 +203,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--queries", help="CSV with header t,x,y (frame index, pixels) or JSON [[t,x,y],...]; on a "
                                      "live source t counts frames from the first one received")
     q.add_argument("--grid", type=_count(1), help="track an N x N grid of points starting at frame 0")
-    t.add_argument("--output", help="output .npz: tracks (T,N,2), visible (T,N), queries, latency_ms, t (T,)")
+    t.add_argument("--output", help="output .npz: tracks (T,N,2), visible (T,N), visible_prob (T,N), queries, "
+                                    "latency_ms, t (T,)")
     t.add_argument("--overlay", help="also write an .mp4 with the tracked points drawn")
     t.add_argument("--jsonl", metavar="PATH", help="one JSON line per frame as it is tracked (- = standard output): "
-                                                   "t, pts_s, latency_ms, skipped, corrupt, points [[x,y,visible]]")
+                                                   "t, pts_s, latency_ms, skipped, corrupt, points [[x,y,visible,prob]]")
     t.add_argument("--tracker", default="s3", help="s3 (default), lk, dis or zero")
     t.add_argument("--checkpoint", help="model checkpoint (.safetensors) for --tracker s3")
     t.add_argument("--fine-checkpoint", help="fine-stage checkpoint (train --stage fine) for --tracker s3")

@@ -6,8 +6,13 @@ positions and visibility of all queries:
     session = tracker.online(queries)          # queries (N, 3) float: t, x, y (pixels)
     for frame in video:                        # frame (H, W, 3) uint8 RGB
         xy, visible = session.step(frame)      # (N, 2) float32 pixels, (N,) bool
+        prob = session.visible_prob            # (N,) float32 in [0, 1], after each step
 
-A query joins at its own frame t_k: before it, its row repeats the query position with
+`visible_prob` is the tracker's probability that each point is visible (for `s3`: the
+visibility classifier's, 0 where the forward-backward check fails; trackers without one
+give 1.0 / 0.0 from the flag), for a user who wants a threshold of their own; the flag is
+the tracker's own decision and need not equal prob >= 0.5 (`s3` asks more of a point to
+come back than to stay, a hysteresis). A query joins at its own frame t_k: before it, its row repeats the query position with
 visible False; at t_k it is exactly the query position, visible True. `Tracker.track`
 runs a whole video through the same path and times every frame.
 """
@@ -27,12 +32,14 @@ from tqdm import tqdm
 
 @dataclass
 class TrackResult:
-    """tracks (T, N, 2) float32 pixels; visible (T, N) bool; latency_ms (T,) float64.
+    """tracks (T, N, 2) float32 pixels; visible (T, N) bool; latency_ms (T,) float64;
+    visible_prob (T, N) float32 in [0, 1] (`OnlineSession.visible_prob`).
     Unpacks as `tracks, visible = result`."""
 
     tracks: np.ndarray
     visible: np.ndarray
     latency_ms: np.ndarray
+    visible_prob: np.ndarray
 
     def __iter__(self):
         return iter((self.tracks, self.visible))
@@ -86,6 +93,7 @@ class OnlineSession(ABC):
         self.query_t = np.round(queries[:, 0]).astype(np.int64)
         self.xy = queries[:, 1:3].astype(np.float32).copy()        # (N, 2) current positions
         self.visible = np.zeros(len(queries), dtype=bool)          # (N,) current visibility
+        self.prob: np.ndarray | None = None                        # (N,) float32, set by trackers that score
         self.started = np.zeros(len(queries), dtype=bool)          # (N,) joined already
         self.t = 0                                                 # index of the next frame
         self.timer = SectionTimer()                                # enable for a profile
@@ -104,6 +112,15 @@ class OnlineSession(ABC):
             self.started |= joining
         self.t += 1
         return self.xy.copy(), self.visible & self.started
+
+    @property
+    def visible_prob(self) -> np.ndarray:
+        """(N,) float32 in [0, 1]: the probability that each point is visible at the last
+        step (the flag as 1.0 / 0.0 for a tracker without one; 0 before a query joins, 1 at
+        its query frame)."""
+        prob = self.visible.astype(np.float32) if self.prob is None else self.prob
+        joined = self.query_t == self.t - 1
+        return np.where(self.started, np.where(joined, 1.0, prob), 0.0).astype(np.float32)
 
     @abstractmethod
     def _advance(self, frame: np.ndarray) -> None:
@@ -133,7 +150,7 @@ class Tracker(ABC):
         the device synchronisation needed to return its result."""
         frames, total = iter_frames(video)
         session = self.online(queries)
-        tracks, visible, latency = [], [], []
+        tracks, visible, prob, latency = [], [], [], []
         for frame in tqdm(frames, total=total, disable=not progress, desc=f"track[{self.name}]",
                           unit="frame", leave=False):
             t0 = time.perf_counter()
@@ -141,11 +158,13 @@ class Tracker(ABC):
             latency.append((time.perf_counter() - t0) * 1000.0)
             tracks.append(xy)
             visible.append(vis)
+            prob.append(session.visible_prob)
         n = len(np.asarray(queries).reshape(-1, 3))
         return TrackResult(
             tracks=np.stack(tracks).astype(np.float32) if tracks else np.zeros((0, n, 2), np.float32),
             visible=np.stack(visible) if visible else np.zeros((0, n), bool),
             latency_ms=np.asarray(latency, dtype=np.float64),
+            visible_prob=np.stack(prob) if prob else np.zeros((0, n), np.float32),
         )
 
 

@@ -67,6 +67,7 @@ class FrameResult(NamedTuple):
     pts_s: float | None     # the source's timestamp, seconds
     xy: np.ndarray          # (N, 2) float32 pixels
     visible: np.ndarray     # (N,) bool
+    visible_prob: np.ndarray  # (N,) float32 in [0, 1] (`OnlineSession.visible_prob`)
     latency_ms: float       # frame out of the decoder -> result ready
     skipped: int            # source frames skipped just before this one (realtime mode)
     corrupt: bool           # the frame's data was flagged as damaged
@@ -78,7 +79,8 @@ class LiveTrack:
     """Everything tracked from a live source. T = frames tracked, N = queries.
 
     t (T,) int64 source frame index; pts_s (T,) float64 (NaN where unknown); tracks
-    (T, N, 2) float32 px; visible (T, N) bool; latency_ms (T,) frame out of the decoder ->
+    (T, N, 2) float32 px; visible (T, N) bool; visible_prob (T, N) float32 in [0, 1];
+    latency_ms (T,) frame out of the decoder ->
     result ready; step_ms (T,) the tracker's own time; skipped (T,) int frames skipped
     just before each; corrupt (T,) bool; received: frames the source delivered; end: why
     it stopped (see `_END_TEXT`), message: a one-line explanation of a fault."""
@@ -88,6 +90,7 @@ class LiveTrack:
     pts_s: np.ndarray
     tracks: np.ndarray
     visible: np.ndarray
+    visible_prob: np.ndarray
     latency_ms: np.ndarray
     step_ms: np.ndarray
     skipped: np.ndarray
@@ -127,9 +130,10 @@ class LiveTrack:
 
     def save_npz(self, path: str | os.PathLike) -> None:
         """Write the npz atomically: the contract's tracks, visible, queries, latency_ms plus
-        t, pts_s, step_ms, skipped, corrupt, frames_received and end."""
+        visible_prob, t, pts_s, step_ms, skipped, corrupt, frames_received and end."""
         with atomic_output(path) as tmp, open(tmp, "wb") as f:
-            np.savez(f, tracks=self.tracks, visible=self.visible, queries=self.queries.astype(np.float32),
+            np.savez(f, tracks=self.tracks, visible=self.visible, visible_prob=self.visible_prob,
+                     queries=self.queries.astype(np.float32),
                      latency_ms=self.latency_ms, t=self.t, pts_s=self.pts_s, step_ms=self.step_ms,
                      skipped=self.skipped, corrupt=self.corrupt, frames_received=np.int64(self.received),
                      end=np.str_(self.end))
@@ -150,7 +154,7 @@ def track_live(source: LiveSource, tracker, queries: np.ndarray, *, fov=None, ma
     session = tracker.online(queries)
     user_t = np.round(queries[:, 0]).astype(np.int64)
     session.query_t = np.full(n, _NEVER, dtype=np.int64)     # joins are scheduled frame by frame below
-    rows: dict[str, list] = {k: [] for k in ("t", "pts", "xy", "vis", "lat", "step", "skip", "bad")}
+    rows: dict[str, list] = {k: [] for k in ("t", "pts", "xy", "vis", "prob", "lat", "step", "skip", "bad")}
     end, message = None, None
     start = time.perf_counter()
     deadline: list[float] = []
@@ -181,12 +185,14 @@ def track_live(source: LiveSource, tracker, queries: np.ndarray, *, fov=None, ma
                 end, message = "error", f"the tracker failed at frame {rec.t}: {exc.__class__.__name__}: {exc}"
                 break
             t1 = time.perf_counter()
+            prob = session.visible_prob
             if fov is not None:
-                vis = vis & fov.contains(xy)
+                inside_fov = fov.contains(xy)
+                vis, prob = vis & inside_fov, np.where(inside_fov, prob, 0.0).astype(np.float32)
             latency = (t1 - rec.received_s) * 1000.0
-            result = FrameResult(rec.t, rec.pts_s, xy, vis, latency, rec.t - last_t - 1, rec.corrupt, rec.frame)
+            result = FrameResult(rec.t, rec.pts_s, xy, vis, prob, latency, rec.t - last_t - 1, rec.corrupt, rec.frame)
             last_t = rec.t
-            for key, value in zip(rows, (rec.t, np.nan if rec.pts_s is None else rec.pts_s, xy, vis, latency,
+            for key, value in zip(rows, (rec.t, np.nan if rec.pts_s is None else rec.pts_s, xy, vis, prob, latency,
                                          (t1 - t0) * 1000.0, result.skipped, rec.corrupt)):
                 rows[key].append(value)
             if on_result is not None:
@@ -216,6 +222,7 @@ def track_live(source: LiveSource, tracker, queries: np.ndarray, *, fov=None, ma
         pts_s=np.asarray(rows["pts"], dtype=np.float64),
         tracks=np.stack(rows["xy"]).astype(np.float32) if m else np.zeros((0, n, 2), np.float32),
         visible=np.stack(rows["vis"]).astype(bool) if m else np.zeros((0, n), bool),
+        visible_prob=np.stack(rows["prob"]).astype(np.float32) if m else np.zeros((0, n), np.float32),
         latency_ms=np.asarray(rows["lat"], dtype=np.float64),
         step_ms=np.asarray(rows["step"], dtype=np.float64),
         skipped=np.asarray(rows["skip"], dtype=np.int64),
@@ -231,8 +238,9 @@ def track_live(source: LiveSource, tracker, queries: np.ndarray, *, fov=None, ma
 
 class JsonlWriter:
     """One JSON line per tracked frame, flushed at once:
-    {"t", "pts_s", "latency_ms", "skipped", "corrupt", "points": [[x, y, visible], ...]}
-    (x, y in px rounded to 1/1000; visible true/false). `path` '-' = standard output."""
+    {"t", "pts_s", "latency_ms", "skipped", "corrupt", "points": [[x, y, visible, prob], ...]}
+    (x, y in px rounded to 1/1000; visible true/false; prob the visibility probability,
+    rounded to 1/1000). `path` '-' = standard output."""
 
     def __init__(self, path: str):
         self.path = path
@@ -243,7 +251,8 @@ class JsonlWriter:
             raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
     def write(self, r: FrameResult) -> None:
-        points = [[round(float(x), 3), round(float(y), 3), bool(v)] for (x, y), v in zip(r.xy, r.visible)]
+        points = [[round(float(x), 3), round(float(y), 3), bool(v), round(float(p), 3)]
+                  for (x, y), v, p in zip(r.xy, r.visible, r.visible_prob)]
         line = {"t": int(r.t), "pts_s": None if r.pts_s is None else round(float(r.pts_s), 6),
                 "latency_ms": round(float(r.latency_ms), 3), "skipped": int(r.skipped), "corrupt": bool(r.corrupt),
                 "points": points}

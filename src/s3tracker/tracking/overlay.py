@@ -1,8 +1,9 @@
 """Overlay video of tracked points: what a user opens to see whether the tracker worked.
 
-Visible points are filled green discs, hidden points hollow red circles; each point drags a
-short trail of its last `trail` positions that fades with age (green where the newer end is
-visible, red where it is hidden). A point is not drawn before its query frame. Marker radius
+Visible points are filled green discs, hidden points hollow cyan rings on a black rim (a
+colour that pink and red tissue never takes, the rim for grey instruments and glare); each
+point drags a short trail of its last `trail` positions that fades with age (green where the
+newer end is visible, cyan where it is hidden). A point is not drawn before its query frame. Marker radius
 and line width scale with the frame size (5 px and 2 px at 1280x1024).
 """
 
@@ -19,7 +20,7 @@ from s3tracker.data.video import VideoWriter
 from s3tracker.errors import atomic_output
 
 GREEN = (0, 255, 0)      # RGB
-RED = (255, 0, 0)
+HIDDEN = (0, 220, 255)   # cyan
 OUTLINE = (0, 0, 0)
 _SHIFT = 4               # cv2 fixed-point bits: coordinates drawn at 1/16 px
 _SCALE = 1 << _SHIFT
@@ -72,7 +73,7 @@ def draw_points(frame: np.ndarray, t: int, tracks: np.ndarray, visible: np.ndarr
         fa = _fixed(a - (x0, y0), w, h)
         fb = _fixed(b - (x0, y0), w, h)
         for p, q, vis in zip(fa, fb, visible[t1, ok]):
-            cv2.line(layer, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), GREEN if vis else RED,
+            cv2.line(layer, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), GREEN if vis else HIDDEN,
                      lw, cv2.LINE_AA, _SHIFT)
         alpha = 1.0 - age / (trail + 1)
         img[y0:y1, x0:x1] = cv2.addWeighted(layer, alpha, roi, 1.0 - alpha, 0.0)
@@ -86,7 +87,8 @@ def draw_points(frame: np.ndarray, t: int, tracks: np.ndarray, visible: np.ndarr
             cv2.circle(img, c, r, GREEN, -1, cv2.LINE_AA, _SHIFT)
             cv2.circle(img, c, r, OUTLINE, 1, cv2.LINE_AA, _SHIFT)
         else:
-            cv2.circle(img, c, r, RED, lw, cv2.LINE_AA, _SHIFT)
+            cv2.circle(img, c, r, OUTLINE, lw + 2, cv2.LINE_AA, _SHIFT)
+            cv2.circle(img, c, r, HIDDEN, lw, cv2.LINE_AA, _SHIFT)
     return img
 
 

@@ -194,8 +194,14 @@ class S3Options:
     consensus_tolerance: float = 1.0
     consensus_share: float = 0.5
     redetect_visible: bool = True
+    recent_appearance: bool = True
 
     def __post_init__(self):
+        for f in fields(self):
+            value, default = getattr(self, f.name), f.default
+            kind = (int, float) if type(default) is float else type(default)
+            if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, kind):
+                raise InputError(f"{f.name} must be {type(default).__name__}, got {value!r}")
         if self.refind_every < 1 or min(self.max_anchors, self.milestone_every, self.redetect_every) < 0:
             raise InputError("refind_every must be at least 1, max_anchors, milestone_every and redetect_every "
                              "at least 0")
@@ -207,8 +213,6 @@ class S3Options:
             raise InputError(f"guess must be one of {', '.join(GUESSES)}, got {self.guess!r}")
         if self.references not in REFERENCES:
             raise InputError(f"references must be one of {', '.join(REFERENCES)}, got {self.references!r}")
-        if not isinstance(self.lk, LKSettings):
-            raise InputError(f"lk must be an LKSettings, got {type(self.lk).__name__}")
 
 
 class S3Tracker(Tracker):
@@ -320,6 +324,8 @@ class S3Session(OnlineSession):
         self.anchors: dict[int, tuple[Encoding, np.ndarray]] = {}   # frame -> (encoding, grey)
         self.query_enc: dict[int, Encoding] = {}      # query frame -> its encoding (re-detection)
         self.ref: torch.Tensor | None = None            # (N, 3, P, P) patches at the query frames
+        self.recent: torch.Tensor | None = None         # (N, 3, P, P) patches at the last sure frame
+        self.prob = np.zeros(n, np.float32) if self.opt.visibility else None    # (N,) `visible_prob`
         self.image: torch.Tensor | None = None          # (1, 3, h, w) current frame at working size, [0, 1]
         self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1], low-passed (fine stage)
         self.qref = None                                # fine references at the query frames (N points)
@@ -445,10 +451,28 @@ class S3Session(OnlineSession):
                                c.patch_size, scale=w / c.config.image_size[1])
 
     @torch.inference_mode()
-    def _classify(self, idx: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """(n,) probability that points idx are visible at xy, from their query-frame patch."""
-        ref = self.ref[torch.from_numpy(idx).to(self.ref.device)]
-        return self.tk.classifier.probability(ref, self._patches(xy)).float().cpu().numpy()
+    def _classify(self, idx: np.ndarray, xy: np.ndarray, recent: bool = True) -> np.ndarray:
+        """(n,) probability that points idx are visible at xy: from their query-frame patch,
+        and (with `recent` and `recent_appearance`) the larger of that and the probability
+        from their patch at the last frame they were sure to be visible
+        (`_remember_appearance`), so that the slow real change of a point's look (lighting,
+        deformation, viewpoint) does not pass for an occluder. (Comparing two positions of
+        one point, re-detection asks the query patch only: the recent patch was taken
+        where the point stands.)"""
+        t = torch.from_numpy(idx).to(self.ref.device)
+        cur = self._patches(xy)
+        prob = self.tk.classifier.probability(self.ref[t], cur)
+        if recent and self.opt.recent_appearance:
+            prob = torch.maximum(prob, self.tk.classifier.probability(self.recent[t], cur))
+        return prob.float().cpu().numpy()
+
+    @torch.inference_mode()
+    def _remember_appearance(self, idx: np.ndarray, xy: np.ndarray, sure: np.ndarray) -> None:
+        """Points idx[sure] (sure (n,) bool: visible at a probability of at least
+        `refind_threshold`) keep their patch at xy[sure] (n, 2) px as their recent look."""
+        if self.opt.recent_appearance and self.tk.classifier is not None and sure.any():
+            at = torch.from_numpy(idx[sure]).to(self.recent.device)
+            self.recent[at] = self._patches(xy[sure])
 
     # ---- OnlineSession hooks ---------------------------------------------------------
     def _observe(self, frame: np.ndarray) -> None:
@@ -473,6 +497,9 @@ class S3Session(OnlineSession):
             if self.ref is None:
                 self.ref = torch.zeros((len(self.queries),) + tuple(patches.shape[1:]), device=patches.device)
             self.ref[torch.from_numpy(np.flatnonzero(joining)).to(patches.device)] = patches
+            if self.recent is None:
+                self.recent = self.ref.clone()
+            self.recent[torch.from_numpy(np.flatnonzero(joining)).to(patches.device)] = patches
         if self.opt.redetect_every and joining.sum() >= REDETECT_MIN_POINTS:
             self.query_enc[self.t] = self.prev
 
@@ -511,6 +538,9 @@ class S3Session(OnlineSession):
         if len(h):
             new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, gray, idx[h], old[h], old[v], new[v], on[v])
         visible = self._hysteresis(ok, prob, was_visible)              # ok: on the frame and consistent
+        if self.prob is not None:
+            self.prob[idx] = np.where(ok, prob, 0.0)
+        self._remember_appearance(idx, new, visible & (prob >= self.opt.refind_threshold))
         moved = tracked & on
         self.velocity[idx[moved]] = new[moved] - old[moved]
         self.xy[idx], self.tracked[idx], self.visible[idx] = new, on, visible
@@ -662,13 +692,13 @@ class S3Session(OnlineSession):
         enc, a_gray = self.anchors[a]
         pair = LazyPair(self.tk.model, enc, cur, self.timer, "rollback transformer")
         a_new, a_ok, a_prob = self._match(pair, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
-        self._found(hid, a_ok & (a_prob >= self.opt.refind_threshold), a_new)
+        self._found(hid, a_ok & (a_prob >= self.opt.refind_threshold), a_new, a_prob)
 
-    def _found(self, idx: np.ndarray, sure: np.ndarray, xy: np.ndarray) -> None:
-        """Points idx[sure] (sure (n,) bool) are found at xy[sure] (xy (n, 2) px): visible
-        there, off their anchors, chaining on from there (idx: the last `_fine` call's points,
-        whose references `_move_references` takes)."""
-        self.xy[idx[sure]], self.anchor_t[idx[sure]] = xy[sure], -1
+    def _found(self, idx: np.ndarray, sure: np.ndarray, xy: np.ndarray, prob: np.ndarray) -> None:
+        """Points idx[sure] (sure (n,) bool) are found at xy[sure] (xy (n, 2) px) with
+        visibility probability prob[sure]: visible there, off their anchors, chaining on from
+        there (idx: the last `_fine` call's points, whose references `_move_references` takes)."""
+        self.xy[idx[sure]], self.anchor_t[idx[sure]], self.prob[idx[sure]] = xy[sure], -1, prob[sure]
         self.visible[idx[sure]] = self.tracked[idx[sure]] = True
         self._move_references(idx, sure)
 
@@ -712,12 +742,13 @@ class S3Session(OnlineSession):
             with self.timer("fine"):
                 here = self.tk.fine.reference(self.frame, torch.from_numpy(self.xy[idx]).to(self.tk.device))
             sure &= self._query_similarity(idx, self.new_ref.desc) > self._query_similarity(idx, here.desc)
+        prob = np.ones(len(idx), np.float32)
         if self.tk.classifier is not None and sure.any():
             with self.timer("visibility"):
-                prob = self._classify(idx, xy)
-                sure &= (prob >= self.opt.refind_threshold) & (prob > self._classify(idx, self.xy[idx]))
+                prob = self._classify(idx, xy, recent=False)
+                sure &= (prob >= self.opt.refind_threshold) & (prob > self._classify(idx, self.xy[idx], recent=False))
         self.velocity[idx[sure]] = 0.0
-        self._found(idx, sure, xy)
+        self._found(idx, sure, xy, prob)
 
     def _query_similarity(self, idx: np.ndarray, desc: torch.Tensor) -> np.ndarray:
         """(n,) cosine similarity of fine descriptors desc (n, C) to points idx's (n,) own,
