@@ -26,6 +26,10 @@ is not scored on that cell (reported as "moved": render again and judge those). 
 are for evaluation only: no threshold or training run may read them, and the frames they
 use (`audit_frames`) are left out of any tuning on these clips.
 
+`--split tune` does the same on other frames of the same clips, `TUNE_FRACTIONS` (a
+quarter and two fifths of the way), with their own labels (`visibility_tune_labels.json`):
+the frames on which a decision may be tuned and compared. None of them is an audit frame.
+
 Scores, per clip and over all cells (labels ``?`` and moved cells excluded):
 false hidden = share of ``v`` cells called hidden; false visible = share of ``o`` cells
 called visible; OA = share of ``v`` and ``o`` cells called right (``v`` visible, ``o`` hidden);
@@ -44,25 +48,29 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from roundtrip import CLIPS, read_forward_frames  # noqa: E402
+from roundtrip import CLIPS, build_tracker, parse_s3_options, read_forward_frames  # noqa: E402
 
 from s3tracker.data.fov import auto_fov, grid_in_mask  # noqa: E402
 from s3tracker.errors import InputError  # noqa: E402
-from s3tracker.tracking import make_tracker  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-LABELS = HERE / "visibility_audit_labels.json"
+LABELS = {"audit": HERE / "visibility_audit_labels.json", "tune": HERE / "visibility_tune_labels.json"}
 DATA = HERE.parents[1] / "shared" / "data"
 AUDIT_FRACTIONS = (0.5, 0.75, 1.0)
+TUNE_FRACTIONS = (0.25, 0.4)
 CONTEXT = 0.08          # half the side of a cell's patch, x the frame width
 CELL_PX = 128           # a patch's side on the sheet
 MOVED_PX = 3.0          # at 640 px width: a position further than this from the judged one is not scored
 LABEL_NAMES = {"v": "visible", "o": "occluded", "l": "lost", "?": "cannot tell"}
 
 
-def audit_frames(num_frames: int) -> list[int]:
-    """The frames judged in a clip of num_frames: round(f (T - 1)) for f in AUDIT_FRACTIONS."""
-    return sorted({int(round(f * (num_frames - 1))) for f in AUDIT_FRACTIONS} - {0})
+def audit_frames(num_frames: int, split: str = "audit") -> list[int]:
+    """The frames judged in a clip of num_frames: round(f (T - 1)) for f in AUDIT_FRACTIONS
+    (split "audit") or TUNE_FRACTIONS ("tune", less any audit frame); never the query frame 0."""
+    def at(fractions: Sequence[float]) -> set[int]:
+        return {int(round(f * (num_frames - 1))) for f in fractions} - {0}
+
+    return sorted(at(AUDIT_FRACTIONS) if split == "audit" else at(TUNE_FRACTIONS) - at(AUDIT_FRACTIONS))
 
 
 def load_clip(name: str, data: Path = DATA) -> np.ndarray:
@@ -79,10 +87,11 @@ def clip_queries(frame0: np.ndarray, grid: int) -> tuple[np.ndarray, "np.ndarray
     return grid_in_mask(grid, fov.placement), fov
 
 
-def track_clip(frames: np.ndarray, queries: np.ndarray, fov, tracker: str) -> dict:
+def track_clip(frames: np.ndarray, queries: np.ndarray, fov, tracker: str, s3_options: dict | None = None) -> dict:
     """Track a clip as `track --fov auto` does -> {"tracks" (T, N, 2), "visible" (T, N)}:
-    a point outside the field of view is hidden."""
-    res = make_tracker(tracker).track(frames, queries)
+    a point outside the field of view is hidden. `s3_options`: `S3Options` fields for the
+    s3 trackers."""
+    res = build_tracker(tracker, s3_options).track(frames, queries)
     return {"tracks": res.tracks, "visible": res.visible & fov.contains(res.tracks)}
 
 
@@ -124,8 +133,8 @@ def render(args: argparse.Namespace) -> int:
     for name in args.clips:
         frames = load_clip(name, Path(args.data))
         queries, fov = clip_queries(frames[0], args.grid)
-        res = track_clip(frames, queries, fov, args.tracker)
-        for t in audit_frames(len(frames)):
+        res = track_clip(frames, queries, fov, args.tracker, parse_s3_options(args.s3_options))
+        for t in audit_frames(len(frames), args.split):
             points = list(range(len(queries)))
             if old is not None:
                 points = [i for i in points if _moved(old, name, t, i, res["tracks"][t, i], frames.shape[2])]
@@ -178,7 +187,7 @@ def score(args: argparse.Namespace) -> int:
         for name in args.clips:
             frames = load_clip(name, Path(args.data))
             queries, fov = clip_queries(frames[0], args.grid)
-            res = track_clip(frames, queries, fov, tracker)
+            res = track_clip(frames, queries, fov, tracker, parse_s3_options(args.s3_options))
             lab, vis, moved = [], [], 0
             for t, points in cells.get(name, {}).items():
                 for i, cell in points.items():
@@ -222,7 +231,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         s.add_argument("--clips", nargs="+", default=list(CLIPS), choices=list(CLIPS), help="clips (default: all four)")
         s.add_argument("--grid", type=int, default=6, help="grid side of the queries at frame 0 (default 6)")
         s.add_argument("--data", default=str(DATA), help=f"the shared clips' folder (default {DATA})")
-        s.add_argument("--labels", default=str(LABELS), help=f"the labels (default {LABELS.name} beside this script)")
+        s.add_argument("--split", choices=list(LABELS), default="audit",
+                       help="the audit's frames (evaluation only) or the tuning frames (default audit)")
+        s.add_argument("--labels", help="the labels (default: the split's JSON beside this script)")
+        s.add_argument("--s3-options", nargs="+", default=[], metavar="KEY=VALUE",
+                       help="S3Options fields for the s3 trackers, values in JSON (e.g. appearance_lag=0)")
     r = sub.choices["render"]
     r.add_argument("--tracker", default="s3", help="the tracker whose positions are judged (default s3)")
     r.add_argument("--out", default="outputs/visibility_audit", help="where the sheets go")
@@ -238,6 +251,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    args.labels = args.labels or str(LABELS[args.split])
     try:
         return render(args) if args.command == "render" else score(args)
     except InputError as exc:

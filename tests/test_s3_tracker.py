@@ -397,11 +397,11 @@ def _tinted(frames: int = 24, width: int = 160, height: int = 128) -> np.ndarray
     return np.stack(out)
 
 
-def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_appearance():
+def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():
     frames = _tinted()
     q = np.array([[0, x, y] for x in (40, 80, 110) for y in (40, 64, 90)], np.float64)
-    old = _trained(recent_appearance=False).track(frames, q)
-    new = _trained().track(frames, q)
+    old = _trained(appearance_lag=0, refind_frames=0).track(frames, q)
+    new = _trained(appearance_lag=1, refind_frames=0).track(frames, q)
     assert old.visible[-1].mean() <= 0.2                  # the query patch alone: the tint reads as hidden
     assert new.visible[-1].mean() >= 0.5                   # the last sure look follows the tint
     assert np.array_equal(old.tracks[:2], new.tracks[:2])
@@ -418,3 +418,40 @@ def test_visible_prob_is_reported_and_agrees_with_the_flags():
     assert (prob[res.visible] >= S3Options().classifier_threshold).all()    # visible -> at least the bar
     lk = make_tracker("lk").track(frames, q)
     assert np.array_equal(lk.visible_prob, lk.visible.astype(np.float32))   # no classifier: the flag
+
+
+class ScheduledClassifier:
+    """Stands in for the visibility classifier: every point's probability on frame t is
+    schedule[t] (whatever the patches), so the decision's logic is seen alone."""
+
+    def __init__(self, real, schedule: list[float]):
+        self.patch_size, self.config, self.schedule, self.session = real.patch_size, real.config, schedule, None
+
+    def probability(self, ref: torch.Tensor, cur: torch.Tensor) -> torch.Tensor:
+        return torch.full((len(ref),), self.schedule[self.session.t])
+
+
+def _scheduled(schedule: list[float], frames: np.ndarray, q: np.ndarray, **options):
+    tracker = _trained(**options)
+    fake = tracker.classifier = ScheduledClassifier(tracker.classifier, schedule)
+    session = fake.session = tracker.online(q)
+    steps = [session.step(f) for f in frames]
+    return np.stack([s[0] for s in steps]), np.stack([s[1] for s in steps]), session
+
+
+def test_a_hidden_point_seen_for_refind_frames_in_a_row_is_visible_again_and_positions_do_not_change():
+    frames = shifting(12, step=1.0)
+    q = np.array([[0, 60, 50], [0, 90, 70]], np.float64)
+    schedule = [1.0] * 4 + [0.1] * 3 + [0.8] * 5          # hidden on 4-6, then seen at 0.8 (< the 0.97 bar)
+    xy_old, vis_old, _ = _scheduled(schedule, frames, q, appearance_lag=0, refind_frames=0)
+    xy_new, vis_new, session = _scheduled(schedule, frames, q, appearance_lag=0, refind_frames=3)
+    assert vis_old[:4].all() and not vis_old[4:].any()      # the bar alone: hidden for good
+    assert not vis_new[4:9].any() and vis_new[9:].all()     # back on the third frame in a row at 0.8
+    assert not session.found[:].any()                        # recovery still asks for the bar
+    assert np.array_equal(xy_old, xy_new)                    # the reported flag moves no position
+
+
+def test_new_decision_options_are_checked():
+    for bad in ({"appearance_lag": -1}, {"refind_frames": -2}, {"appearance_lag": 1.5}):
+        with pytest.raises(InputError):
+            S3Options(**bad)

@@ -52,7 +52,7 @@ def test_a_position_that_moved_is_not_scored():
 
 
 def test_the_committed_labels_are_complete_and_on_the_audit_frames():
-    doc = json.loads(audit.LABELS.read_text())
+    doc = json.loads(audit.LABELS["audit"].read_text())
     assert doc["how"] and doc["tracker"]
     labels = [c["label"] for frames in doc["cells"].values() for pts in frames.values() for c in pts.values()]
     assert len(labels) >= 300 and set(labels) <= set(audit.LABEL_NAMES)

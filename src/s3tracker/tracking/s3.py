@@ -35,6 +35,17 @@ per point:
       is lost below `classifier_threshold` (0.5); a hidden point is visible again only at
       `refind_threshold` (0.97), a hysteresis that keeps the edge of an occluder from
       passing for the point.
+   c. Two decisions on that evidence: `found` (the one above) steers rollback and
+      re-detection (4, 5); what is reported (`visible`, and `visible_prob`, the classifier's
+      probability, 0 where the cycle check fails) adds what real video needs, and moves no
+      position. Its classifier also compares the patch with a recent look of the point,
+      K to 2K frames old (`appearance_lag` K, 8), and keeps the larger probability, so that
+      a real change of look (lighting, deformation, the camera's view) does not pass for
+      an occluder, while an occluder, which changes the look within a few frames, still
+      does; and a hidden point is visible again after `refind_frames` (3) frames in a row
+      consistent and at `classifier_threshold`, not only at `refind_threshold`: a sticky
+      false "hidden" was most of what a person judging real frames saw
+      (`benchmarks/visibility_audit.py`, `docs/visibility_real.md`).
 3. Neighbour support (`support`; `docs/fine_stage.md`): tissue moves smoothly, so the
    points tracked together support each other. A point's fine search is centred where the
    weighted median of its neighbours' motion carries it (weights exp(-d^2 / 2 sigma^2),
@@ -158,7 +169,10 @@ class S3Options:
     Refinement: max_refine (coarse nodes a refined point may move from its coarse match), lk.
     Visibility: cycle_threshold (working-resolution px, without the fine stage),
     classifier_threshold (a visible point is lost below it), refind_threshold (a hidden point
-    is visible again at it). Neighbour support: support, support_sigma (x frame width),
+    is visible again at it). The reported flag: appearance_lag (frames; the recent look the
+    classifier also asks is K to 2K frames old; 0: the query patch only), refind_frames
+    (frames in a row seen at classifier_threshold that bring a hidden point back; 0: only
+    refind_threshold does). Neighbour support: support, support_sigma (x frame width),
     slip_threshold (fine samples; 0: no slip check), guess (where a visible point's fine
     search is centred: "coarse", its neighbours' coarse matches on this frame, or
     "velocity", their moves on the previous one). Rollback (points without support):
@@ -194,7 +208,8 @@ class S3Options:
     consensus_tolerance: float = 1.0
     consensus_share: float = 0.5
     redetect_visible: bool = True
-    recent_appearance: bool = True
+    appearance_lag: int = 8
+    refind_frames: int = 3
 
     def __post_init__(self):
         for f in fields(self):
@@ -202,9 +217,10 @@ class S3Options:
             kind = (int, float) if type(default) is float else type(default)
             if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, kind):
                 raise InputError(f"{f.name} must be {type(default).__name__}, got {value!r}")
-        if self.refind_every < 1 or min(self.max_anchors, self.milestone_every, self.redetect_every) < 0:
-            raise InputError("refind_every must be at least 1, max_anchors, milestone_every and redetect_every "
-                             "at least 0")
+        if self.refind_every < 1 or min(self.max_anchors, self.milestone_every, self.redetect_every,
+                                        self.appearance_lag, self.refind_frames) < 0:
+            raise InputError("refind_every must be at least 1, max_anchors, milestone_every, redetect_every, "
+                             "appearance_lag and refind_frames at least 0")
         if not self.consensus_tolerance > 0 or not 0 < self.consensus_share <= 1:
             raise InputError("consensus_tolerance must be positive, consensus_share in (0, 1]")
         if not self.support_sigma > 0 or not min(self.slip_threshold, self.chain_step, self.antialias) >= 0:
@@ -324,8 +340,12 @@ class S3Session(OnlineSession):
         self.anchors: dict[int, tuple[Encoding, np.ndarray]] = {}   # frame -> (encoding, grey)
         self.query_enc: dict[int, Encoding] = {}      # query frame -> its encoding (re-detection)
         self.ref: torch.Tensor | None = None            # (N, 3, P, P) patches at the query frames
-        self.recent: torch.Tensor | None = None         # (N, 3, P, P) patches at the last sure frame
+        self.recent: torch.Tensor | None = None         # (N, 3, P, P) a recent sure look, >= appearance_lag frames old
+        self.pending: torch.Tensor | None = None        # (N, 3, P, P) the next one, taken at pending_t
+        self.pending_t = np.zeros(n, np.int64)          # (N,) frame of each pending look
         self.prob = np.zeros(n, np.float32) if self.opt.visibility else None    # (N,) `visible_prob`
+        self.found = np.zeros(n, bool)                  # (N,) trusted by the query patch (steers recovery)
+        self.streak = np.zeros(n, np.int64)             # (N,) frames in a row consistent and >= classifier_threshold
         self.image: torch.Tensor | None = None          # (1, 3, h, w) current frame at working size, [0, 1]
         self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1], low-passed (fine stage)
         self.qref = None                                # fine references at the query frames (N points)
@@ -408,12 +428,13 @@ class S3Session(OnlineSession):
         """Track points idx from `start` (n, 2) in frame 0 of a pair (the previous frame when
         `chained`, else an anchor; `pair` gives its transformed features when the coarse
         match is needed) to frame 1 -> (positions (n, 2), consistent (n,) bool,
-        probability (n,) float). `guess` (n, 2) px, NaN rows allowed: where the fine stage
+        probabilities (n, 2) float: `_classify`'s). `guess` (n, 2) px, NaN rows allowed: where the fine stage
         searches instead of the coarse match. Consistent: inside the frame and (with
         visibility on) the fine stage's forward-backward error is at most `fine_threshold`
         samples, or, without a fine stage, the reverse coarse track returns within
-        `cycle_threshold` working-resolution pixels of `start`. Probability: the classifier's that the point is visible
-        at its new position (1 without a classifier or with visibility off)."""
+        `cycle_threshold` working-resolution pixels of `start`. Probabilities: the
+        classifier's that the point is visible at its new position (1 without a classifier or
+        with visibility off)."""
         coarse = guess
         if coarse is None or not np.isfinite(coarse).all():
             g0, g1 = pair()
@@ -425,7 +446,7 @@ class S3Session(OnlineSession):
             coarse, fb = self._fine(idx, coarse, chained)
         new = self._refine(gray0, gray1, start, coarse)
         ok = inside(new, self.width, self.height)
-        prob = np.ones(len(new), np.float32)
+        prob = np.ones((len(new), 2), np.float32)
         if not self.opt.visibility:
             return new, ok, prob
         with self.timer("visibility"):
@@ -451,28 +472,36 @@ class S3Session(OnlineSession):
                                c.patch_size, scale=w / c.config.image_size[1])
 
     @torch.inference_mode()
-    def _classify(self, idx: np.ndarray, xy: np.ndarray, recent: bool = True) -> np.ndarray:
-        """(n,) probability that points idx are visible at xy: from their query-frame patch,
-        and (with `recent` and `recent_appearance`) the larger of that and the probability
-        from their patch at the last frame they were sure to be visible
-        (`_remember_appearance`), so that the slow real change of a point's look (lighting,
-        deformation, viewpoint) does not pass for an occluder. (Comparing two positions of
-        one point, re-detection asks the query patch only: the recent patch was taken
-        where the point stands.)"""
+    def _classify(self, idx: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """(n, 2) probabilities that points idx are visible at xy: [:, 0] from their
+        query-frame patch (it steers rollback and re-detection, `found`); [:, 1] what is
+        reported (`visible`): with `appearance_lag` K > 0, the larger of that and the
+        probability from a recent look of theirs, at least K frames old
+        (`_remember_appearance`), so that a slow real change of a point's look (lighting,
+        deformation, viewpoint) does not pass for an occluder, while an occluder, which
+        changes the look within a few frames, still does not pass for the point; the query
+        one with K = 0."""
         t = torch.from_numpy(idx).to(self.ref.device)
         cur = self._patches(xy)
-        prob = self.tk.classifier.probability(self.ref[t], cur)
-        if recent and self.opt.recent_appearance:
-            prob = torch.maximum(prob, self.tk.classifier.probability(self.recent[t], cur))
-        return prob.float().cpu().numpy()
+        query = self.tk.classifier.probability(self.ref[t], cur)
+        seen = torch.maximum(query, self.tk.classifier.probability(self.recent[t], cur)) \
+            if self.opt.appearance_lag and len(idx) else query
+        return torch.stack([query, seen], 1).float().cpu().numpy()
 
     @torch.inference_mode()
     def _remember_appearance(self, idx: np.ndarray, xy: np.ndarray, sure: np.ndarray) -> None:
         """Points idx[sure] (sure (n,) bool: visible at a probability of at least
-        `refind_threshold`) keep their patch at xy[sure] (n, 2) px as their recent look."""
-        if self.opt.recent_appearance and self.tk.classifier is not None and sure.any():
-            at = torch.from_numpy(idx[sure]).to(self.recent.device)
-            self.recent[at] = self._patches(xy[sure])
+        `refind_threshold`) whose pending look is at least `appearance_lag` frames old make
+        it their recent look, and their patch at xy (n, 2) px the pending one: the recent
+        look is K to 2K frames old."""
+        if not self.opt.appearance_lag or self.tk.classifier is None:
+            return
+        due = sure & (self.t - self.pending_t[idx] >= self.opt.appearance_lag)
+        if due.any():
+            at = torch.from_numpy(idx[due]).to(self.recent.device)
+            self.recent[at] = self.pending[at]
+            self.pending[at] = self._patches(xy[due])
+            self.pending_t[idx[due]] = self.t
 
     # ---- OnlineSession hooks ---------------------------------------------------------
     def _observe(self, frame: np.ndarray) -> None:
@@ -481,6 +510,8 @@ class S3Session(OnlineSession):
 
     def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
         self.anchor_t[joining] = -1
+        self.found[joining] = True
+        self.streak[joining] = 0
         self.tracked[joining] = True
         self.velocity[joining] = 0.0
         if self.tk.fine is not None:
@@ -498,17 +529,19 @@ class S3Session(OnlineSession):
                 self.ref = torch.zeros((len(self.queries),) + tuple(patches.shape[1:]), device=patches.device)
             self.ref[torch.from_numpy(np.flatnonzero(joining)).to(patches.device)] = patches
             if self.recent is None:
-                self.recent = self.ref.clone()
-            self.recent[torch.from_numpy(np.flatnonzero(joining)).to(patches.device)] = patches
+                self.recent, self.pending = self.ref.clone(), self.ref.clone()
+            at = torch.from_numpy(np.flatnonzero(joining)).to(patches.device)
+            self.recent[at] = self.pending[at] = patches
+            self.pending_t[joining] = self.t
         if self.opt.redetect_every and joining.sum() >= REDETECT_MIN_POINTS:
             self.query_enc[self.t] = self.prev
 
     @torch.inference_mode()
     def _advance(self, frame: np.ndarray) -> None:
         cur, gray = self._encode(frame), to_gray(frame)
-        idx, old, was_visible, visible = self._chain(cur, gray)
+        idx, old, was_found, found = self._chain(cur, gray)
         if self.opt.visibility:
-            self._anchor_lost(idx, old, was_visible, visible)
+            self._anchor_lost(idx, old, was_found, found)
         for a in self._due_anchors():
             self._refind(a, cur, gray)
         if self.opt.visibility and self.tk.fine is not None and self.query_enc and self.opt.redetect_every \
@@ -521,30 +554,34 @@ class S3Session(OnlineSession):
     # ---- the steps of _advance -------------------------------------------------------
     def _chain(self, cur: Encoding, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Chaining: every started point from the previous frame to this one (encoding cur,
-        grey image gray); positions, `tracked` and visibility (by `_hysteresis`) updated in
-        place -> (idx (n,) the points, old (n, 2) their previous positions, was_visible (n,),
-        visible (n,)). Points on the frame go first (`_chain_tracked`), those that left it
+        grey image gray); positions, `tracked`, `found` and `visible` (each by `_hysteresis`,
+        from `_classify`'s two probabilities) updated in place -> (idx (n,) the points, old
+        (n, 2) their previous positions, was_found (n,), found (n,)). Points on the frame go first (`_chain_tracked`), those that left it
         after them (`_chain_off_frame`). Visibility does not steer positions: a point judged
         hidden is matched like any other (`docs/fine_stage.md`)."""
         pair = LazyPair(self.tk.model, self.prev, cur, self.timer, "transformer")
         idx = np.flatnonzero(self.started)
         old = self.xy[idx].copy()
-        tracked, was_visible = self.tracked[idx], self.visible[idx]
+        tracked, was_found, was_visible = self.tracked[idx], self.found[idx], self.visible[idx]
         n = len(idx)
-        new, on, ok, prob = old.copy(), np.zeros(n, bool), np.zeros(n, bool), np.ones(n, np.float32)
+        new, on, ok, prob = old.copy(), np.zeros(n, bool), np.zeros(n, bool), np.ones((n, 2), np.float32)
         v, h = np.flatnonzero(tracked), np.flatnonzero(~tracked)
         if len(v):
             new[v], on[v], ok[v], prob[v] = self._chain_tracked(pair, gray, idx[v], old[v])
         if len(h):
             new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, gray, idx[h], old[h], old[v], new[v], on[v])
-        visible = self._hysteresis(ok, prob, was_visible)              # ok: on the frame and consistent
+        found = self._hysteresis(ok, prob[:, 0], was_found)             # ok: on the frame and consistent
+        self.streak[idx] = np.where(ok & (prob[:, 1] >= self.opt.classifier_threshold), self.streak[idx] + 1, 0)
+        visible = self._hysteresis(ok, prob[:, 1], was_visible)
+        if self.opt.refind_frames:                  # seen again for refind_frames frames in a row
+            visible |= self.streak[idx] >= self.opt.refind_frames
         if self.prob is not None:
-            self.prob[idx] = np.where(ok, prob, 0.0)
-        self._remember_appearance(idx, new, visible & (prob >= self.opt.refind_threshold))
+            self.prob[idx] = np.where(ok, prob[:, 1], 0.0)
+        self._remember_appearance(idx, new, visible & (prob[:, 1] >= self.opt.refind_threshold))
         moved = tracked & on
         self.velocity[idx[moved]] = new[moved] - old[moved]
-        self.xy[idx], self.tracked[idx], self.visible[idx] = new, on, visible
-        return idx, old, was_visible, visible
+        self.xy[idx], self.tracked[idx], self.found[idx], self.visible[idx] = new, on, found, visible
+        return idx, old, was_found, found
 
     def _chain_tracked(self, pair: LazyPair, gray: np.ndarray, idx: np.ndarray, old: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -692,14 +729,14 @@ class S3Session(OnlineSession):
         enc, a_gray = self.anchors[a]
         pair = LazyPair(self.tk.model, enc, cur, self.timer, "rollback transformer")
         a_new, a_ok, a_prob = self._match(pair, a_gray, gray, self.anchor_xy[hid], hid, chained=False)
-        self._found(hid, a_ok & (a_prob >= self.opt.refind_threshold), a_new, a_prob)
+        self._found(hid, a_ok & (a_prob[:, 0] >= self.opt.refind_threshold), a_new, a_prob[:, 1])
 
     def _found(self, idx: np.ndarray, sure: np.ndarray, xy: np.ndarray, prob: np.ndarray) -> None:
         """Points idx[sure] (sure (n,) bool) are found at xy[sure] (xy (n, 2) px) with
         visibility probability prob[sure]: visible there, off their anchors, chaining on from
         there (idx: the last `_fine` call's points, whose references `_move_references` takes)."""
         self.xy[idx[sure]], self.anchor_t[idx[sure]], self.prob[idx[sure]] = xy[sure], -1, prob[sure]
-        self.visible[idx[sure]] = self.tracked[idx[sure]] = True
+        self.found[idx[sure]] = self.visible[idx[sure]] = self.tracked[idx[sure]] = True
         self._move_references(idx, sure)
 
     def _redetect(self, q: int, cur: Encoding) -> None:
@@ -715,7 +752,7 @@ class S3Session(OnlineSession):
         (`_query_similarity`) and to the classifier, which it must pass at
         `refind_threshold`; chaining then goes on from it."""
         pts = np.flatnonzero(self.query_t == q)
-        if self.visible[pts].all() and not self.opt.redetect_visible:
+        if self.found[pts].all() and not self.opt.redetect_visible:
             return
         g0, g1 = LazyPair(self.tk.model, self.query_enc[q], cur, self.timer, "re-detection transformer")()
         start = self.queries[pts, 1:3].astype(np.float32)
@@ -726,7 +763,7 @@ class S3Session(OnlineSession):
         if model is None or follow.mean() < self.opt.consensus_share:
             return
         carried = project(model, start)
-        left = ~self.visible[pts]
+        left = ~self.found[pts]
         if self.opt.redetect_visible:
             left |= np.linalg.norm(carried - self.xy[pts], axis=1) > tol
         left &= inside(carried, self.width, self.height)
@@ -745,8 +782,8 @@ class S3Session(OnlineSession):
         prob = np.ones(len(idx), np.float32)
         if self.tk.classifier is not None and sure.any():
             with self.timer("visibility"):
-                prob = self._classify(idx, xy, recent=False)
-                sure &= (prob >= self.opt.refind_threshold) & (prob > self._classify(idx, self.xy[idx], recent=False))
+                prob = self._classify(idx, xy)[:, 0]
+                sure &= (prob >= self.opt.refind_threshold) & (prob > self._classify(idx, self.xy[idx])[:, 0])
         self.velocity[idx[sure]] = 0.0
         self._found(idx, sure, xy, prob)
 
