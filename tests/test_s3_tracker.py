@@ -207,7 +207,7 @@ def _knocked_off(tracker: S3Tracker, hide: bool):
         if t == 5:
             session.xy[0] += [0, 40]
             if hide:
-                session.visible[0] = False
+                session.found[0] = session.visible[0] = False      # what steers recovery, and the flag
         xy, visible = session.step(frame)
         seen.append(visible[0])
     return session, float(np.linalg.norm(xy[0] - (q[0, 1:] + [step * 7, 0]))), np.array(seen)
@@ -216,15 +216,15 @@ def _knocked_off(tracker: S3Tracker, hide: bool):
 def test_a_hidden_point_off_its_tissue_is_re_detected_from_its_query_frame():
     """Re-detection: the points of a query frame agree on one motion (the texture shifts), so
     a hidden point knocked off its tissue is found again where that motion carries it, and is
-    visible there; without re-detection it stays where it was knocked to."""
+    visible there; without re-detection it stays where it was knocked to, not found."""
     for every in (2, 0):
         session, err, seen = _knocked_off(_trained(redetect_every=every), hide=True)
         if every:
             assert err < 1.0 and seen[-1], err
             assert len(session.query_enc) == 1
         else:
-            assert err > 30 and not seen[-1], err
-            assert not session.query_enc
+            assert err > 30 and not session.found[0], err       # not re-found (the reported flag may come
+            assert not session.query_enc                          # back on a look-alike: refind_frames)
 
 
 def test_re_detection_serves_one_query_frame_per_try_in_turn(monkeypatch):
