@@ -104,6 +104,8 @@ DECISION_SETTINGS: list[tuple[str, str, dict]] = [
     ("back only at the re-find bar", "s3", {"refind_frames": 0}),
     ("back after 2 frames seen", "s3", {"refind_frames": 2}),
     ("back after 5 frames seen", "s3", {"refind_frames": 5}),
+    ("a sure look outweighs the cycle check", "s3", {"cycle_override": True}),
+    ("the cycle check vetoes a sure look", "s3", {"cycle_override": False}),
 ]
 SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS, "decision": DECISION_SETTINGS}
 

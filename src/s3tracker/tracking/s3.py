@@ -210,6 +210,7 @@ class S3Options:
     redetect_visible: bool = True
     appearance_lag: int = 8
     refind_frames: int = 3
+    cycle_override: bool = True
 
     def __post_init__(self):
         for f in fields(self):
@@ -571,6 +572,8 @@ class S3Session(OnlineSession):
         if len(h):
             new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, gray, idx[h], old[h], old[v], new[v], on[v])
         found = self._hysteresis(ok, prob[:, 0], was_found)             # ok: on the frame and consistent
+        if self.opt.cycle_override:                 # a sure look outweighs an ambiguous match
+            ok = ok | (on & (prob[:, 1] >= self.opt.refind_threshold))
         self.streak[idx] = np.where(ok & (prob[:, 1] >= self.opt.classifier_threshold), self.streak[idx] + 1, 0)
         visible = self._hysteresis(ok, prob[:, 1], was_visible)
         if self.opt.refind_frames:                  # seen again for refind_frames frames in a row
