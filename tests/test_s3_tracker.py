@@ -455,3 +455,21 @@ def test_new_decision_options_are_checked():
     for bad in ({"appearance_lag": -1}, {"refind_frames": -2}, {"appearance_lag": 1.5}):
         with pytest.raises(InputError):
             S3Options(**bad)
+
+
+def test_a_sure_look_outweighs_a_failed_cycle_check_only_in_the_reported_flag(monkeypatch):
+    frames = shifting(8, step=1.0)
+    q = np.array([[0, 60, 50], [0, 90, 70]], np.float64)
+    match = S3Session._match
+
+    def inconsistent(self, *args, **kwargs):             # every cycle check fails
+        new, ok, prob = match(self, *args, **kwargs)
+        return new, np.zeros_like(ok), prob
+
+    monkeypatch.setattr(S3Session, "_match", inconsistent)
+    xy_on, vis_on, on = _scheduled([0.99] * 8, frames, q)
+    xy_off, vis_off, off = _scheduled([0.99] * 8, frames, q, cycle_override=False)
+    assert vis_on[1:].all() and not vis_off[1:].any()
+    assert not on.found.any() and not off.found.any()     # recovery still sees the failed check
+    assert np.array_equal(xy_on, xy_off)
+    assert (on.visible_prob == np.float32(0.99)).all() and (off.visible_prob == 0).all()
