@@ -20,8 +20,9 @@ either side of the defaults. `--sweep fine`: the fine stage's forward-backward t
 its references (a milestone every 4, 8, 16 frames; the chained reference moved on every
 frame or only after 4 or 8 samples of motion, against the default 2), the fine stage's
 low-pass off or doubled, and refinement on/off.
-`--sweep decision`: the reported flag's recent look (`appearance_lag`) and its way back
-(`refind_frames`), each off and on either side of the default.
+`--sweep decision`: the reported flag's parts added one at a time from the decision
+before 2026-12-18 (`docs/visibility_real.md`), then its recent look (`appearance_lag`) and
+its way back (`refind_frames`) on either side of the default.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
@@ -97,15 +98,15 @@ SUPPORT_SETTINGS: list[tuple[str, str, dict]] = [
 
 DECISION_SETTINGS: list[tuple[str, str, dict]] = [
     ("s3 (defaults)", "s3", {}),
-    ("the query patch only, 0.97 to come back (before 2026-12-18)", "s3", {"appearance_lag": 0, "refind_frames": 0}),
-    ("no recent look", "s3", {"appearance_lag": 0}),
-    ("recent look 1-2 frames old", "s3", {"appearance_lag": 1}),
-    ("recent look 16-32 frames old", "s3", {"appearance_lag": 16}),
-    ("back only at the re-find bar", "s3", {"refind_frames": 0}),
-    ("back after 2 frames seen", "s3", {"refind_frames": 2}),
-    ("back after 5 frames seen", "s3", {"refind_frames": 5}),
-    ("a sure look outweighs the cycle check", "s3", {"cycle_override": True}),
-    ("the cycle check vetoes a sure look", "s3", {"cycle_override": False}),
+    ("before: the query patch only, 0.97 to come back", "s3",
+     {"appearance_lag": 0, "refind_frames": 0, "cycle_override": False}),
+    ("+ back after 3 frames seen", "s3", {"appearance_lag": 0, "cycle_override": False}),
+    ("+ a recent look 8-16 frames old", "s3", {"cycle_override": False}),
+    ("recent look 1-2 frames old", "s3", {"appearance_lag": 1, "cycle_override": False}),
+    ("recent look 16-32 frames old", "s3", {"appearance_lag": 16, "cycle_override": False}),
+    ("back only at the re-find bar", "s3", {"refind_frames": 0, "cycle_override": False}),
+    ("back after 2 frames seen", "s3", {"refind_frames": 2, "cycle_override": False}),
+    ("back after 5 frames seen", "s3", {"refind_frames": 5, "cycle_override": False}),
 ]
 SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS, "decision": DECISION_SETTINGS}
 

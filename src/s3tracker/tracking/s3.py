@@ -43,8 +43,9 @@ per point:
       a real change of look (lighting, deformation, the camera's view) does not pass for
       an occluder, while an occluder, which changes the look within a few frames, still
       does; and a hidden point is visible again after `refind_frames` (3) frames in a row
-      consistent and at `classifier_threshold`, not only at `refind_threshold`: a sticky
-      false "hidden" was most of what a person judging real frames saw
+      consistent and at `classifier_threshold`, not only at `refind_threshold`, and a sure
+      look outweighs a failed cycle check (`cycle_override`): a sticky false "hidden" was
+      most of what a person judging real frames saw
       (`benchmarks/visibility_audit.py`, `docs/visibility_real.md`).
 3. Neighbour support (`support`; `docs/fine_stage.md`): tissue moves smoothly, so the
    points tracked together support each other. A point's fine search is centred where the
@@ -172,7 +173,8 @@ class S3Options:
     is visible again at it). The reported flag: appearance_lag (frames; the recent look the
     classifier also asks is K to 2K frames old; 0: the query patch only), refind_frames
     (frames in a row seen at classifier_threshold that bring a hidden point back; 0: only
-    refind_threshold does). Neighbour support: support, support_sigma (x frame width),
+    refind_threshold does), cycle_override (a probability of at least refind_threshold
+    outweighs a failed cycle check). Neighbour support: support, support_sigma (x frame width),
     slip_threshold (fine samples; 0: no slip check), guess (where a visible point's fine
     search is centred: "coarse", its neighbours' coarse matches on this frame, or
     "velocity", their moves on the previous one). Rollback (points without support):
@@ -429,8 +431,8 @@ class S3Session(OnlineSession):
         """Track points idx from `start` (n, 2) in frame 0 of a pair (the previous frame when
         `chained`, else an anchor; `pair` gives its transformed features when the coarse
         match is needed) to frame 1 -> (positions (n, 2), consistent (n,) bool,
-        probabilities (n, 2) float: `_classify`'s). `guess` (n, 2) px, NaN rows allowed: where the fine stage
-        searches instead of the coarse match. Consistent: inside the frame and (with
+        probabilities (n, 2) float: `_classify`'s). `guess` (n, 2) px, NaN rows allowed:
+        where the fine stage searches instead of the coarse match. Consistent: inside the frame and (with
         visibility on) the fine stage's forward-backward error is at most `fine_threshold`
         samples, or, without a fine stage, the reverse coarse track returns within
         `cycle_threshold` working-resolution pixels of `start`. Probabilities: the
@@ -528,10 +530,10 @@ class S3Session(OnlineSession):
             patches = self._patches(self.xy[joining])
             if self.ref is None:
                 self.ref = torch.zeros((len(self.queries),) + tuple(patches.shape[1:]), device=patches.device)
-            self.ref[torch.from_numpy(np.flatnonzero(joining)).to(patches.device)] = patches
+            at = torch.from_numpy(np.flatnonzero(joining)).to(patches.device)
+            self.ref[at] = patches
             if self.recent is None:
                 self.recent, self.pending = self.ref.clone(), self.ref.clone()
-            at = torch.from_numpy(np.flatnonzero(joining)).to(patches.device)
             self.recent[at] = self.pending[at] = patches
             self.pending_t[joining] = self.t
         if self.opt.redetect_every and joining.sum() >= REDETECT_MIN_POINTS:
@@ -555,10 +557,10 @@ class S3Session(OnlineSession):
     # ---- the steps of _advance -------------------------------------------------------
     def _chain(self, cur: Encoding, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Chaining: every started point from the previous frame to this one (encoding cur,
-        grey image gray); positions, `tracked`, `found` and `visible` (each by `_hysteresis`,
-        from `_classify`'s two probabilities) updated in place -> (idx (n,) the points, old
-        (n, 2) their previous positions, was_found (n,), found (n,)). Points on the frame go first (`_chain_tracked`), those that left it
-        after them (`_chain_off_frame`). Visibility does not steer positions: a point judged
+        grey image gray); positions, `tracked`, `found` (`_hysteresis`) and `visible`
+        (`_reported`) updated in place, from `_classify`'s two probabilities -> (idx (n,) the
+        points, old (n, 2) their previous positions, was_found (n,), found (n,)). Points on
+        the frame go first (`_chain_tracked`), those that left it after them (`_chain_off_frame`). Visibility does not steer positions: a point judged
         hidden is matched like any other (`docs/fine_stage.md`)."""
         pair = LazyPair(self.tk.model, self.prev, cur, self.timer, "transformer")
         idx = np.flatnonzero(self.started)
@@ -572,15 +574,7 @@ class S3Session(OnlineSession):
         if len(h):
             new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, gray, idx[h], old[h], old[v], new[v], on[v])
         found = self._hysteresis(ok, prob[:, 0], was_found)             # ok: on the frame and consistent
-        if self.opt.cycle_override:                 # a sure look outweighs an ambiguous match
-            ok = ok | (on & (prob[:, 1] >= self.opt.refind_threshold))
-        self.streak[idx] = np.where(ok & (prob[:, 1] >= self.opt.classifier_threshold), self.streak[idx] + 1, 0)
-        visible = self._hysteresis(ok, prob[:, 1], was_visible)
-        if self.opt.refind_frames:                  # seen again for refind_frames frames in a row
-            visible |= self.streak[idx] >= self.opt.refind_frames
-        if self.prob is not None:
-            self.prob[idx] = np.where(ok, prob[:, 1], 0.0)
-        self._remember_appearance(idx, new, visible & (prob[:, 1] >= self.opt.refind_threshold))
+        visible = self._reported(idx, new, on, ok, prob[:, 1], was_visible)
         moved = tracked & on
         self.velocity[idx[moved]] = new[moved] - old[moved]
         self.xy[idx], self.tracked[idx], self.found[idx], self.visible[idx] = new, on, found, visible
@@ -683,6 +677,24 @@ class S3Session(OnlineSession):
             out[:, c] = at[:, c] + disp[order, c][med]
         out[w.sum(1) < SUPPORT_WEIGHT] = np.nan
         return out
+
+    def _reported(self, idx: np.ndarray, xy: np.ndarray, on: np.ndarray, ok: np.ndarray, seen: np.ndarray,
+                  was_visible: np.ndarray) -> np.ndarray:
+        """The reported flag (n,) of points idx at xy (n, 2) px (on: on the frame; ok: and
+        consistent; seen: `_classify`'s reported probability, (n,)); `visible_prob` and the
+        recent looks updated. With `cycle_override`, a sure look (>= `refind_threshold`)
+        outweighs a failed cycle check; with `refind_frames` M, M frames in a row consistent
+        and at `classifier_threshold` bring a hidden point back, beside `_hysteresis`."""
+        if self.opt.cycle_override:
+            ok = ok | (on & (seen >= self.opt.refind_threshold))
+        self.streak[idx] = np.where(ok & (seen >= self.opt.classifier_threshold), self.streak[idx] + 1, 0)
+        visible = self._hysteresis(ok, seen, was_visible)
+        if self.opt.refind_frames:
+            visible |= self.streak[idx] >= self.opt.refind_frames
+        if self.prob is not None:
+            self.prob[idx] = np.where(ok, seen, 0.0)
+        self._remember_appearance(idx, xy, visible & (seen >= self.opt.refind_threshold))
+        return visible
 
     def _hysteresis(self, ok: np.ndarray, prob: np.ndarray, was_visible: np.ndarray) -> np.ndarray:
         """(n,) visible: consistent and a classifier probability of at least
