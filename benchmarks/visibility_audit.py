@@ -50,7 +50,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from roundtrip import CLIPS, build_tracker, parse_s3_options, read_forward_frames  # noqa: E402
 
-from s3tracker.data.fov import auto_fov, grid_in_mask  # noqa: E402
+from s3tracker.data.fov import FieldOfView, auto_fov, grid_in_mask  # noqa: E402
 from s3tracker.errors import InputError  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -81,13 +81,14 @@ def load_clip(name: str, data: Path = DATA) -> np.ndarray:
     return read_forward_frames(data / rel, crop, 0)[0]
 
 
-def clip_queries(frame0: np.ndarray, grid: int) -> tuple[np.ndarray, "np.ndarray"]:
+def clip_queries(frame0: np.ndarray, grid: int) -> tuple[np.ndarray, FieldOfView]:
     """(queries (N, 3) at t = 0 on the field of view's placement grid, the field of view)."""
     fov = auto_fov(frame0)
     return grid_in_mask(grid, fov.placement), fov
 
 
-def track_clip(frames: np.ndarray, queries: np.ndarray, fov, tracker: str, s3_options: dict | None = None) -> dict:
+def track_clip(frames: np.ndarray, queries: np.ndarray, fov: FieldOfView, tracker: str,
+               s3_options: dict | None = None) -> dict:
     """Track a clip as `track --fov auto` does -> {"tracks" (T, N, 2), "visible" (T, N)}:
     a point outside the field of view is hidden. `s3_options`: `S3Options` fields for the
     s3 trackers."""
