@@ -86,7 +86,7 @@ import numpy as np
 
 from s3tracker.errors import InputError
 from s3tracker.eval.metrics import TAPVID_SIZE, TAPVID_THRESHOLDS, evaluation_mask, latency_summary, tapvid_metrics
-from s3tracker.tracking import inside, tracker_names
+from s3tracker.tracking import inside, parse_options, tracker_names
 
 import roundtrip as rt     # the sibling script (its folder is on sys.path, as for any script)
 
@@ -526,7 +526,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                             points=args.points, instruments=args.instruments, flicker=args.flicker,
                             noise=args.noise, shadow=args.shadow)
         results = evaluate(seq, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint,
-                           s3_options=rt.parse_s3_options(args.s3_options))
+                           s3_options=parse_options(args.s3_options))
     except InputError as exc:
         print(f"real_occlusion: error: {exc}", file=sys.stderr)
         return 2

@@ -91,7 +91,7 @@ from tqdm import tqdm
 
 from s3tracker.errors import InputError
 from s3tracker.eval.metrics import latency_summary, stir_summary
-from s3tracker.tracking import TRACKERS, LazyFactory, inside, make_tracker, tracker_names
+from s3tracker.tracking import TRACKERS, LazyFactory, inside, make_tracker, parse_options, tracker_names
 
 THRESHOLDS: tuple[int, ...] = (2, 4, 8, 16, 32)
 REFERENCE_WIDTH = 640
@@ -415,28 +415,13 @@ def score(distances: list[np.ndarray], hidden: list[tuple[int, int]], latencies:
 def build_tracker(name: str, s3_options: dict | None = None, **options):
     """make_tracker(name) with those of `options` (e.g. device, fine_checkpoint; None: the
     tracker's default) that its constructor takes, and for the s3 trackers the `S3Options`
-    fields `s3_options` (`parse_s3_options`)."""
+    fields `s3_options` (`s3tracker.tracking.parse_options`)."""
     given = {k: v for k, v in options.items() if v is not None}
     factory = TRACKERS.get(name)
     target = factory.resolve() if isinstance(factory, LazyFactory) else factory
     takes = inspect.signature(target).parameters if target is not None else {}
     extra = s3_options if s3_options and name.startswith("s3") else {}
     return make_tracker(name, **{k: v for k, v in given.items() if k in takes}, **extra)
-
-
-def parse_s3_options(items: Sequence[str]) -> dict:
-    """["redetect_visible=false", "chain_step=4"] -> {"redetect_visible": False, "chain_step": 4}
-    (values in JSON; a bare word is a string); `InputError` for an item without "="."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise InputError(f"--s3-options takes KEY=VALUE items, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
 
 
 def evaluate_clips(clips: Sequence[Clip], trackers: Sequence[str], device: str = "cpu",
@@ -607,7 +592,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         trackers, machine = prepare(args.trackers, args.threads, args.device)
         clips = load_clips(Path(args.data), args.clips, args.max_frames, args.seed, args.points, args.span)
         results = evaluate_clips(clips, trackers, device=args.device, fine_checkpoint=args.fine_checkpoint,
-                                 s3_options=parse_s3_options(args.s3_options))
+                                 s3_options=parse_options(args.s3_options))
     except InputError as exc:
         print(f"roundtrip: error: {exc}", file=sys.stderr)
         return 2

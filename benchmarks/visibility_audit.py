@@ -48,10 +48,11 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from roundtrip import CLIPS, build_tracker, parse_s3_options, read_forward_frames  # noqa: E402
+from roundtrip import CLIPS, build_tracker, read_forward_frames  # noqa: E402
 
 from s3tracker.data.fov import FieldOfView, auto_fov, grid_in_mask  # noqa: E402
 from s3tracker.errors import InputError  # noqa: E402
+from s3tracker.tracking import parse_options  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 LABELS = {"audit": HERE / "visibility_audit_labels.json", "tune": HERE / "visibility_tune_labels.json"}
@@ -134,7 +135,7 @@ def render(args: argparse.Namespace) -> int:
     for name in args.clips:
         frames = load_clip(name, Path(args.data))
         queries, fov = clip_queries(frames[0], args.grid)
-        res = track_clip(frames, queries, fov, args.tracker, parse_s3_options(args.s3_options))
+        res = track_clip(frames, queries, fov, args.tracker, parse_options(args.s3_options))
         for t in audit_frames(len(frames), args.split):
             points = list(range(len(queries)))
             if old is not None:
@@ -188,7 +189,7 @@ def score(args: argparse.Namespace) -> int:
         for name in args.clips:
             frames = load_clip(name, Path(args.data))
             queries, fov = clip_queries(frames[0], args.grid)
-            res = track_clip(frames, queries, fov, tracker, parse_s3_options(args.s3_options))
+            res = track_clip(frames, queries, fov, tracker, parse_options(args.s3_options))
             lab, vis, moved = [], [], 0
             for t, points in cells.get(name, {}).items():
                 for i, cell in points.items():

@@ -146,3 +146,26 @@ def test_make_data_warns_once_when_its_seeds_cross_a_range(tmp_path):
     proc = _run("make-data", str(tmp_path / "e"), "--clips", "2", "--frames", "2", "--size", "64x64",
                 "--seed", "898", "--points", "2")
     assert proc.returncode == 0 and "warning" not in proc.stderr, proc.stderr
+
+
+def test_track_takes_tracker_options_and_refuses_bad_ones(moving_video, tmp_path, capsys):
+    out = tmp_path / "t.npz"
+    args = ["track", str(moving_video), "--grid", "2", "--tracker", "lk", "--output", str(out)]
+    assert main(args + ["--option", "win_size=9"]) == 0 and out.is_file()
+    out.unlink()
+    for bad in (["--option", "no_such_key=1"], ["--option", "win_size"]):
+        assert main(args + bad) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("s3tracker: error:"), err
+        assert not out.exists()
+
+
+def test_s3_options_from_the_command_line_are_checked(moving_video, tmp_path, capsys):
+    out = tmp_path / "t.npz"
+    args = ["track", str(moving_video), "--grid", "2", "--output", str(out)]
+    for bad, said in ((["--option", "appearance_lag=-1"], "appearance_lag"),
+                      (["--option", "cycle_override=maybe"], "cycle_override must be bool")):
+        assert main(args + bad) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and said in err[0], err
+        assert not out.exists()

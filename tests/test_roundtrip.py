@@ -188,13 +188,14 @@ def test_fine_checkpoint_reaches_the_s3_trackers_only(tmp_path: Path):
 
 def test_s3_options_reach_the_s3_trackers_only():
     from s3tracker.errors import InputError
+    from s3tracker.tracking import parse_options
 
-    opts = rt.parse_s3_options(["redetect_visible=false", "chain_step=4", "guess=velocity"])
+    opts = parse_options(["redetect_visible=false", "chain_step=4", "guess=velocity"])
     assert opts == {"redetect_visible": False, "chain_step": 4, "guess": "velocity"}
     assert rt.build_tracker("lk", opts).name == "lk"                                   # not taken: ignored
     tracker = rt.build_tracker("s3-lk", opts, device="cpu")
     assert not tracker.options.redetect_visible and tracker.options.chain_step == 4 and tracker.options.refine
     with pytest.raises(InputError, match="KEY=VALUE"):
-        rt.parse_s3_options(["redetect_visible"])
+        parse_options(["redetect_visible"])
     with pytest.raises(InputError, match="no_such_option"):
         rt.build_tracker("s3", {"no_such_option": 1})

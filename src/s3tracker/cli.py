@@ -57,13 +57,20 @@ _learning_rate = _real(lambda v: math.isfinite(v) and v > 0, "a positive finite 
 _probability = _real(lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]")
 
 
+OPTION_HELP = ("a tracker setting, repeatable, value in JSON: for the s3 trackers any S3Options field "
+               "(e.g. appearance_lag=0, refind_frames=5; docs/usage.md), for lk its keywords (e.g. win_size=31)")
+
+
 def _tracker_options(args: argparse.Namespace) -> dict:
-    """--checkpoint and --device, which only the model tracker takes."""
+    """--checkpoint and --device, which only the model tracker takes, and every --option
+    KEY=VALUE (`parse_options`; a key the tracker does not take is refused when it is made)."""
+    from s3tracker.tracking import parse_options
+
     opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "device")
             if (v := getattr(args, k, None))}
     if opts and not args.tracker.startswith("s3"):
         raise InputError(f"--{'/--'.join(opts).replace('_', '-')} applies to the s3 trackers only")
-    return opts
+    return {**opts, **parse_options(getattr(args, "option", None) or [])}
 
 
 def _positive_seconds(text: str) -> float:
@@ -213,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--fine-checkpoint", help="fine-stage checkpoint (train --stage fine) for --tracker s3")
     t.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for --tracker s3")
     t.add_argument("--device", choices=["cpu", "cuda"], help="device for --tracker s3 (default cpu)")
+    t.add_argument("--option", action="append", metavar="KEY=VALUE", help=OPTION_HELP)
     t.add_argument("--stereo", action="store_true",
                    help="3-D tracking of a STIR sequence (with right/ and calib.json) or a SurgT case: the npz adds "
                         "points_3d (T,N,3) mm in the left camera frame (NaN: no valid disparity), tracks_right, "
@@ -249,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--fine-checkpoint")
     e.add_argument("--visibility-checkpoint")
     e.add_argument("--device", choices=["cpu", "cuda"])
+    e.add_argument("--option", action="append", metavar="KEY=VALUE", help=OPTION_HELP)
     e.add_argument("--max-clips", type=_count(1), help="evaluate only the first N clips")
     e.add_argument("--3d", dest="three_d", action="store_true",
                    help="stereo: the STIR 3-D protocol (mm) too, needs right/ and calib.json, writes "

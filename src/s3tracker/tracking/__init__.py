@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import importlib
 import inspect
-from typing import Callable
+import json
+from typing import Callable, Sequence
 
 from s3tracker.errors import InputError
 from s3tracker.tracking.base import OnlineSession, Tracker, TrackResult, inside
@@ -54,6 +55,23 @@ def tracker_names() -> list[str]:
     return list(TRACKERS)
 
 
+def parse_options(items: Sequence[str]) -> dict:
+    """["redetect_visible=false", "chain_step=4"] -> {"redetect_visible": False, "chain_step": 4}:
+    tracker options as the command line gives them (`track --option`, the benchmarks'
+    `--s3-options`); values in JSON, a bare word is a string. `InputError` for an item
+    without "=" (whether the tracker takes the key and value, `make_tracker` says)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"tracker options are KEY=VALUE (e.g. appearance_lag=0), got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def make_tracker(name: str, **options) -> Tracker:
     """Build the tracker registered as `name` with keyword `options`.
 
@@ -73,5 +91,5 @@ def make_tracker(name: str, **options) -> Tracker:
     return tracker
 
 
-__all__ = ["TRACKERS", "LazyFactory", "make_tracker", "tracker_names", "Tracker", "OnlineSession",
+__all__ = ["TRACKERS", "LazyFactory", "make_tracker", "parse_options", "tracker_names", "Tracker", "OnlineSession",
            "TrackResult", "inside", "ZeroTracker", "LKTracker", "DISTracker"]
