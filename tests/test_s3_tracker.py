@@ -473,3 +473,16 @@ def test_a_sure_look_outweighs_a_failed_cycle_check_only_in_the_reported_flag(mo
     assert not on.found.any() and not off.found.any()     # recovery still sees the failed check
     assert np.array_equal(xy_on, xy_off)
     assert (on.visible_prob == np.float32(0.99)).all() and (off.visible_prob == 0).all()
+
+
+@pytest.mark.parametrize("missing, stage", [("fine.safetensors", "fine stage"),
+                                            ("visibility.safetensors", "visibility classifier")])
+def test_a_missing_packaged_stage_is_an_error_not_a_weaker_tracker(missing, stage, monkeypatch, tmp_path):
+    import s3tracker.tracking.s3 as s3
+
+    packaged = s3._packaged
+    monkeypatch.setattr(s3, "_packaged", lambda name: tmp_path / name if name == missing else packaged(name))
+    with pytest.raises(InputError, match=f"packaged {stage} is missing"):
+        S3Tracker.load()
+    off = {"fine": False} if stage == "fine stage" else {"visibility": False}
+    assert S3Tracker.load(options=S3Options(**off))              # asked for explicitly: fine

@@ -130,6 +130,16 @@ def _packaged(name: str) -> Path:
     return Path(str(resources.files("s3tracker") / "weights" / name))
 
 
+def _installed(name: str, what: str, off: str) -> Path:
+    """The packaged weights `name`; `InputError` if the installation lacks them (a tracker
+    without the stage is another tracker: `S3Options(off)` asks for it explicitly)."""
+    path = _packaged(name)
+    if not path.is_file():
+        raise InputError(f"the packaged {what} is missing from the installation ({path}): reinstall, give its "
+                         f"checkpoint, or run without it with S3Options({off})")
+    return path
+
+
 def default_checkpoint() -> Path:
     """The tracker checkpoint shipped in the package (trained by the recipe in docs/training.md)."""
     path = _packaged(DEFAULT_CHECKPOINT)
@@ -260,17 +270,16 @@ class S3Tracker(Tracker):
         if options.fine:
             from s3tracker.model.fine import FineMatcher, load_fine
 
-            if fine_net is None and (fine_checkpoint is not None or _packaged(DEFAULT_FINE).is_file()):
-                fine_net = load_fine(fine_checkpoint or _packaged(DEFAULT_FINE), self.device)
-            if fine_net is not None:
-                self.fine = FineMatcher(fine_net, recentre=options.recentre)
+            if fine_net is None:
+                fine_net = load_fine(fine_checkpoint or _installed(DEFAULT_FINE, "fine stage", "fine=False"),
+                                     self.device)
+            self.fine = FineMatcher(fine_net, recentre=options.recentre)
         self.classifier = None
         if options.visibility:
-            path = visibility_checkpoint or _packaged(DEFAULT_VISIBILITY)
-            if visibility_checkpoint is not None or Path(path).is_file():
-                from s3tracker.model.visibility import load_visibility
+            from s3tracker.model.visibility import load_visibility
 
-                self.classifier = load_visibility(path, self.device)
+            path = visibility_checkpoint or _installed(DEFAULT_VISIBILITY, "visibility classifier", "visibility=False")
+            self.classifier = load_visibility(path, self.device)
 
     @classmethod
     def load(cls, checkpoint: str | Path | None = None, *, device: str = "cpu",
