@@ -185,7 +185,7 @@ def cmd_train_visibility(args: argparse.Namespace) -> int:
                              patch_size=args.patch_size, size=(args.size[1], args.size[0]),
                              crop_bottom=args.crop_bottom, seed=args.seed, checkpoint_every=args.checkpoint_every,
                              val_every=args.val_every, val_clips=args.val_clips, threads=args.threads,
-                             resume=args.resume)
+                             resume=args.resume, real_pairs=args.real_pairs, init=args.init)
     path = train_visibility(opts)
     print(f"weights: {path}")
     return 0
@@ -320,6 +320,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"held-out synthetic clips for validation (seeds {VAL_SEED}..)")
     v.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
     v.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
+    v.add_argument("--real-pairs", type=_probability, default=0.0, metavar="SHARE",
+                   help="share of samples drawn from real correspondences the packaged tracker finds, cycle-"
+                        "consistent, in the --data videos (train/real_pairs.py; default 0: none)")
+    v.add_argument("--init", metavar="WEIGHTS", help="start from these classifier weights (fine-tuning), e.g. "
+                                                     "src/s3tracker/weights/visibility.safetensors")
     v.set_defaults(func=cmd_train_visibility)
     return p
 

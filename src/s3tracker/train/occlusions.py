@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -44,7 +45,9 @@ KINDS = ("clean", "instrument", "smoke", "glare", "border", "wrong")
 class OcclusionMix:
     """Relative frequencies of the sample kinds (normalised) and the geometry of `cur`.
 
-    same_frame: share of pairs whose `cur` comes from the same frame (exact correspondence);
+    real: share of samples drawn from real correspondences when `make_visibility_batch` has
+    them (`train.real_pairs`); same_frame: share of the others whose `cur` comes from the
+    same frame (exact correspondence);
     max_gap: largest frame gap otherwise; jitter: std of the position error, patch px
     (clipped at 2.5 std); rotate: largest rotation, degrees; zoom: largest scale factor;
     elastic: largest amplitude of the smooth non-rigid warp, patch px (zero at the centre)."""
@@ -55,6 +58,7 @@ class OcclusionMix:
     glare: float = 0.03
     border: float = 0.10
     wrong: float = 0.13
+    real: float = 0.0
     same_frame: float = 0.7
     max_gap: int = 2
     jitter: float = 0.8
@@ -327,26 +331,36 @@ def _windows(frames: list[np.ndarray], centres: torch.Tensor, half: int) -> tupl
 
 
 def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.random.Generator,
-                          mix: OcclusionMix = OcclusionMix(), scale: float = 1.0) -> VisibilityBatch:
+                          mix: OcclusionMix = OcclusionMix(), scale: float = 1.0,
+                          pairs: Sequence[np.ndarray] | None = None) -> VisibilityBatch:
     """One labelled batch drawn from `bank` (frames at the classifier's working size) and
-    `rng` only. `scale`: frame px between patch samples (as in `extract_patches`)."""
+    `rng` only. `scale`: frame px between patch samples (as in `extract_patches`). `pairs`:
+    per clip of the bank, real correspondences (M_i, 6) (t, x, y, t2, x2, y2;
+    `train.real_pairs`): a share `mix.real` of the samples takes one, its `cur` centred
+    where the point went instead of where it was (without pairs, or at `mix.real` 0, the
+    batch is the one drawn before they existed)."""
     g = torch.Generator().manual_seed(int(rng.integers(2**62)))
     kind = torch.from_numpy(rng.choice(len(KINDS), size=batch, p=mix.probabilities()))
     wrong = kind == KINDS.index("wrong")
     lengths = np.array([len(c) for c in bank.clips], dtype=np.float64)
     clip_ids = rng.choice(len(bank.clips), size=batch, p=lengths / lengths.sum())
     h, w = bank.clips[0].shape[1:3]
-    ref_frames, cur_frames, pts = [], [], []
+    ref_frames, cur_frames, pts, went = [], [], [], []
     for i, is_wrong in zip(clip_ids, wrong.tolist()):
         clip = bank.clips[i]
-        t = int(rng.integers(len(clip)))
-        t2 = t
-        if rng.random() > mix.same_frame:
-            t2 = int(np.clip(t + rng.choice([-1, 1]) * rng.integers(1, mix.max_gap + 1), 0, len(clip) - 1))
-        for _ in range(8):   # avoid points on black (outside a circular field, masks)
-            p = rng.uniform([1, 1], [w - 2, h - 2])
-            if clip[t, int(p[1]), int(p[0])].max() > 12:
-                break
+        if pairs is not None and mix.real > 0 and len(pairs[i]) and rng.random() < mix.real:
+            t, x, y, t2, x2, y2 = pairs[i][rng.integers(len(pairs[i]))]
+            t, t2, p, q = int(t), int(t2), np.array([x, y]), np.array([x2, y2])
+        else:
+            t = int(rng.integers(len(clip)))
+            t2 = t
+            if rng.random() > mix.same_frame:
+                t2 = int(np.clip(t + rng.choice([-1, 1]) * rng.integers(1, mix.max_gap + 1), 0, len(clip) - 1))
+            for _ in range(8):   # avoid points on black (outside a circular field, masks)
+                p = rng.uniform([1, 1], [w - 2, h - 2])
+                if clip[t, int(p[1]), int(p[0])].max() > 12:
+                    break
+            q = p
         ref_frames.append(clip[t])
         if is_wrong and rng.random() < 0.3:   # hard negative from another clip's frame
             other = bank.clips[rng.integers(len(bank.clips))]
@@ -354,21 +368,23 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
         else:
             cur_frames.append(clip[t2])
         pts.append(p)
-    p = torch.tensor(np.stack(pts), dtype=torch.float32)
+        went.append(q)
+    p = torch.tensor(np.stack(pts), dtype=torch.float32)             # (B, 2) the point at the ref frame
+    q = torch.tensor(np.stack(went), dtype=torch.float32)            # (B, 2) and where it is at the cur frame
     offs = patch_offsets(patch, scale)                                          # (P, P, 2)
 
     # current patch: same point, small affine warp + tracking jitter (or a far location)
     A = _affine(g, batch, mix.rotate, mix.zoom)
     jitter = (mix.jitter * torch.randn(batch, 2, generator=g)).clamp(-2.5 * mix.jitter, 2.5 * mix.jitter) * scale
-    centre = p + jitter
+    centre = q + jitter
     if wrong.any():
         nw = int(wrong.sum())
         far = torch.tensor(rng.uniform([0, 0], [w - 1, h - 1], size=(nw, 2)), dtype=torch.float32)
-        d = far - p[wrong]
+        d = far - q[wrong]
         mind = max(0.5 * patch * scale, 6.0 * scale)
         short = d.norm(dim=1) < mind
         d[short] = d[short] / d[short].norm(dim=1, keepdim=True).clamp(min=1e-3) * mind
-        centre[wrong] = (p[wrong] + d).clamp(torch.tensor([0.0, 0.0]), torch.tensor([w - 1.0, h - 1.0]))
+        centre[wrong] = (q[wrong] + d).clamp(torch.tensor([0.0, 0.0]), torch.tensor([w - 1.0, h - 1.0]))
     half = int(math.ceil(0.5 * patch * scale * mix.zoom * 1.1 * math.sqrt(2))) + 3
     win, corner = _windows(ref_frames, p, half)
     ref = pixel_grid_sample(win, p[:, None, None] - corner[:, None, None] + offs)          # (B, 3, P, P)

@@ -85,6 +85,8 @@ class VisibilityOptions(RunOptions):
     val_clips: int = 10
     val_frames: int = 24
     threads: int | None = None
+    real_pairs: float = 0.0                  # share of samples from real correspondences (train.real_pairs)
+    init: str | None = None                  # weights to start from (a classifier of the same shape)
 
     def check(self) -> None:
         super().check()
@@ -98,3 +100,5 @@ class VisibilityOptions(RunOptions):
             raise InputError("--val-frames must be at least 2")
         if self.threads is not None and self.threads < 1:
             raise InputError("--threads must be at least 1")
+        if not 0 <= self.real_pairs <= 1:
+            raise InputError("--real-pairs must be a share in [0, 1]")

@@ -249,3 +249,14 @@ def fit(loop: Loop, net: torch.nn.Module, optimizer: torch.optim.Optimizer, star
         if loop.log is not None:
             loop.log.close()
     return step
+
+
+def load_init(net: torch.nn.Module, path: str, kind: str, cfg) -> None:
+    """Start from the weights of `path` (a model or checkpoint file of the same stage and
+    config: fine-tuning); `InputError` otherwise. The optimiser and the schedule start afresh."""
+    from s3tracker.model.checkpoint import load_state_checked, read_checkpoint
+
+    saved, state, _, _ = read_checkpoint(path, kind=kind, config_type=type(cfg))
+    if saved != cfg:
+        raise InputError(f"--init {path} holds a model of another shape than this run's ({saved} against {cfg})")
+    load_state_checked(net, state, path)

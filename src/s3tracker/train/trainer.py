@@ -26,7 +26,7 @@ from s3tracker.model.network import S3Net
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.objective import CycleObjective
 from s3tracker.train.options import RunOptions
-from s3tracker.train.run import MAX_BAD_STEPS, Loop, RunFolder, RunLog, fit, make_optimizer, warmup_cosine
+from s3tracker.train.run import MAX_BAD_STEPS, Loop, RunFolder, RunLog, fit, load_init, make_optimizer, warmup_cosine
 from s3tracker.train.views import apply_view, photometric, random_views, warp_labels
 
 __all__ = ["MAX_BAD_STEPS", "Stage", "TrainOptions", "build_stage", "lr_at", "make_batch", "train", "warmup_cosine"]
@@ -153,17 +153,6 @@ def _setup_distributed(device: str) -> tuple[int, int, torch.device]:
     return rank, world, dev
 
 
-def _load_init(net: torch.nn.Module, path: str, kind: str, cfg) -> None:
-    """Start from the weights of `path` (a model or checkpoint file of the same stage and
-    config: fine-tuning); `InputError` otherwise. The optimiser and the schedule start afresh."""
-    from s3tracker.model.checkpoint import load_state_checked, read_checkpoint
-
-    saved, state, _, _ = read_checkpoint(path, kind=kind, config_type=type(cfg))
-    if saved != cfg:
-        raise InputError(f"--init {path} holds a {saved.name} model of another shape than this run's {cfg.name}")
-    load_state_checked(net, state, path)
-
-
 def train(opts: TrainOptions) -> Path:
     """Train (or resume) a model; returns the path of the weights-only file."""
     opts.check()
@@ -173,7 +162,7 @@ def train(opts: TrainOptions) -> Path:
     stage = build_stage(opts)
     cfg, net = stage.config, stage.net
     if opts.init and not opts.resume:                  # on --resume the checkpoint has the weights
-        _load_init(net, opts.init, stage.kind, cfg)
+        load_init(net, opts.init, stage.kind, cfg)
     run = RunFolder(opts.out, "model.safetensors", main=main_proc)
 
     objective = stage.objective.to(device)

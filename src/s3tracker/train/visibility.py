@@ -29,7 +29,7 @@ from s3tracker.train.curves import Panel, plot_log
 from s3tracker.train.frames import FrameBank
 from s3tracker.train.occlusions import OcclusionMix, make_visibility_batch
 from s3tracker.train.options import MAX_VAL_CLIPS, VAL_SEED, VisibilityOptions
-from s3tracker.train.run import Loop, RunFolder, RunLog, fit, make_optimizer, warmup_cosine
+from s3tracker.train.run import Loop, RunFolder, RunLog, fit, load_init, make_optimizer, warmup_cosine
 
 __all__ = ["MAX_VAL_CLIPS", "VAL_SEED", "VisibilityOptions", "VisibilityValidator", "binary_scores", "lr_at",
            "plot_visibility_curves", "train_visibility"]
@@ -121,6 +121,18 @@ def train_visibility(opts: VisibilityOptions) -> Path:
         torch.set_num_threads(threads)
 
 
+def mine_bank(bank: FrameBank, progress: bool = False) -> list[np.ndarray]:
+    """Real correspondences (`train.real_pairs.mine_pairs`, by the packaged `s3-novis`
+    tracker) for every clip of the bank, in its order."""
+    from s3tracker.tracking import make_tracker
+    from s3tracker.train.real_pairs import mine_pairs
+
+    tracker = make_tracker("s3-novis")
+    pairs = [mine_pairs(clip, tracker) for clip in tqdm(bank.clips, desc="mining real pairs", disable=not progress)]
+    print(f"real pairs: {sum(len(p) for p in pairs)} from {len(pairs)} videos")
+    return pairs
+
+
 def _train(opts: VisibilityOptions) -> Path:
     cfg = VisibilityConfig(patch_size=opts.patch_size, image_size=tuple(int(v) for v in opts.size))
     run = RunFolder(opts.out, "visibility.safetensors")
@@ -129,6 +141,8 @@ def _train(opts: VisibilityOptions) -> Path:
     net = VisibilityNet(cfg)
     optimizer = make_optimizer(net, opts.lr, opts.weight_decay)
     start = 0
+    if opts.init and not opts.resume:                  # on --resume the checkpoint has the weights
+        load_init(net, opts.init, KIND, cfg)
     if opts.resume:
         def same_run(saved: VisibilityConfig, meta: dict) -> None:
             if saved != cfg:
@@ -144,13 +158,14 @@ def _train(opts: VisibilityOptions) -> Path:
     log = RunLog(run.out, plot_visibility_curves)
     print(f"training the visibility classifier on {bank.num_frames} frames from {len(bank.clips)} videos, "
           f"steps {start}..{opts.steps}, {torch.get_num_threads()} thread(s)")
-    mix = OcclusionMix()
+    mix = OcclusionMix(real=opts.real_pairs)
+    pairs = mine_bank(bank, opts.progress) if opts.real_pairs else None
     options = opts.logged()
     sums = {"loss": 0.0, "correct": 0.0, "n": 0}
 
     def forward(step: int, logging: bool):
         batch = make_visibility_batch(bank, opts.batch_size, cfg.patch_size, np.random.default_rng([opts.seed, step]),
-                                      mix)
+                                      mix, pairs=pairs)
         logits = net(batch.ref, batch.cur)
         return F.binary_cross_entropy_with_logits(logits, batch.label), (logits.detach(), batch.label)
 
