@@ -27,7 +27,7 @@ demo: install
 	$(BIN)/s3tracker make-data $(DEMO)/data --clips 1 --frames 48 --size 640x512 --seed 1000
 	$(BIN)/s3tracker track $(DEMO)/data/synth_01000/left/seq00 --grid 10 \
 		--output $(DEMO)/tracks.npz --overlay $(DEMO)/overlay.mp4
-	@echo "demo outputs: $(DEMO)/tracks.npz (tracks, visible, queries, latency_ms) and $(DEMO)/overlay.mp4"
+	@echo "demo outputs: $(DEMO)/tracks.npz (tracks, visible, visible_prob, queries, latency_ms) and $(DEMO)/overlay.mp4"
 
 test: dev
 	$(BIN)/python -m pytest
