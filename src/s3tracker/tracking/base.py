@@ -12,8 +12,9 @@ positions and visibility of all queries:
 visibility classifier's, 0 where the forward-backward check fails; trackers without one
 give 1.0 / 0.0 from the flag), for a user who wants a threshold of their own; the flag is
 the tracker's own decision and need not equal prob >= 0.5 (`s3` asks more of a point to
-come back than to stay, a hysteresis). A query joins at its own frame t_k: before it, its row repeats the query position with
-visible False; at t_k it is exactly the query position, visible True. `Tracker.track`
+come back than to stay, a hysteresis). A query joins at its own frame t_k: before it, its
+row repeats the query position with visible False; at t_k it is exactly the query
+position, visible True. `Tracker.track`
 runs a whole video through the same path and times every frame.
 """
 
