@@ -22,7 +22,9 @@ judge sees positions only. Each cell gets one label:
 
 Labels (`visibility_audit_labels.json` beside this script) record, per cell, the position
 judged; a tracker whose position there moved more than `MOVED_PX` x width / 640 px from it
-is not scored on that cell (reported as "moved": render again and judge those). The labels
+is not scored on that cell (reported as "moved": `render --moved-only` draws those, and
+`merge TEMPLATE` adds their judgements to the labels as further positions of the same
+cells, so one set of labels serves every tracker judged so far). The labels
 are for evaluation only: no threshold or training run may read them, and the frames they
 use (`audit_frames`) are left out of any tuning on these clips.
 
@@ -162,9 +164,40 @@ def _read_labels(path: Path) -> dict:
     return doc["cells"]
 
 
-def _moved(cells: dict, clip: str, t: int, i: int, xy: np.ndarray, width: int) -> bool:
+def _judged(cells: dict, clip: str, t: int, i: int, xy: np.ndarray, width: int) -> str | None:
+    """The label judged for point i on frame t of clip at a position within MOVED_PX x
+    width / 640 px of xy (the nearest, when a cell was judged at several positions: its
+    "xy" and "label", then each {"xy", "label"} of its "more"), None if none is that near."""
     cell = cells.get(clip, {}).get(str(t), {}).get(str(i))
-    return cell is None or float(np.hypot(*(xy - cell["xy"]))) > MOVED_PX * width / 640
+    if cell is None:
+        return None
+    judged = [cell] + cell.get("more", [])
+    d = [float(np.hypot(*(xy - j["xy"]))) for j in judged]
+    k = int(np.argmin(d))
+    return judged[k]["label"] if d[k] <= MOVED_PX * width / 640 else None
+
+
+def _moved(cells: dict, clip: str, t: int, i: int, xy: np.ndarray, width: int) -> bool:
+    return _judged(cells, clip, t, i, xy, width) is None
+
+
+def merge(args: argparse.Namespace) -> int:
+    """Judgements of a `render --moved-only` template (its "label"s filled in) join the
+    labels as further positions of their cells ("more")."""
+    doc = json.loads(Path(args.labels).read_text())
+    new = json.loads(Path(args.judged).read_text())
+    added = 0
+    for clip, frames in new.items():
+        for t, points in frames.items():
+            for i, cell in points.items():
+                if cell["label"] not in LABEL_NAMES:
+                    raise InputError(f"{args.judged}: {clip} frame {t} point {i}: label {cell['label']!r} is not one "
+                                     f"of {', '.join(LABEL_NAMES)}")
+                doc["cells"][clip][t][i].setdefault("more", []).append({"xy": cell["xy"], "label": cell["label"]})
+                added += 1
+    Path(args.labels).write_text(json.dumps(doc, indent=1))
+    print(f"{added} judgements added to {args.labels}")
+    return 0
 
 
 def score_cells(labels: list[str], called_visible: Sequence[bool]) -> dict:
@@ -193,12 +226,13 @@ def score(args: argparse.Namespace) -> int:
             lab, vis, moved = [], [], 0
             for t, points in cells.get(name, {}).items():
                 for i, cell in points.items():
-                    if cell["label"] not in ("v", "o", "l"):
-                        continue
-                    if _moved(cells, name, int(t), int(i), res["tracks"][int(t), int(i)], frames.shape[2]):
+                    label = _judged(cells, name, int(t), int(i), res["tracks"][int(t), int(i)], frames.shape[2])
+                    if label is None:
                         moved += 1
                         continue
-                    lab.append(cell["label"])
+                    if label not in ("v", "o", "l"):
+                        continue
+                    lab.append(label)
                     vis.append(bool(res["visible"][int(t), int(i)]))
             rows[name] = {**score_cells(lab, vis), "moved": moved}
             pooled_lab += lab
@@ -228,7 +262,7 @@ def table(report: dict) -> str:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="command", required=True)
-    for cmd in ("render", "score"):
+    for cmd in ("render", "score", "merge"):
         s = sub.add_parser(cmd)
         s.add_argument("--clips", nargs="+", default=list(CLIPS), choices=list(CLIPS), help="clips (default: all four)")
         s.add_argument("--grid", type=int, default=6, help="grid side of the queries at frame 0 (default 6)")
@@ -248,6 +282,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     s = sub.choices["score"]
     s.add_argument("--trackers", nargs="+", default=["s3"], help="trackers to score (default s3)")
     s.add_argument("--json", help="also write the scores here")
+    sub.choices["merge"].add_argument("judged", help="a render --moved-only labels_template.json, labels filled in")
     return p.parse_args(argv)
 
 
@@ -255,7 +290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     args.labels = args.labels or str(LABELS[args.split])
     try:
-        return render(args) if args.command == "render" else score(args)
+        return {"render": render, "score": score, "merge": merge}[args.command](args)
     except InputError as exc:
         print(f"visibility_audit: error: {exc}", file=sys.stderr)
         return 2

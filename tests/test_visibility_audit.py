@@ -80,3 +80,19 @@ def test_a_missing_clip_is_one_line_exit_2(tmp_path, capsys):
     assert audit.main(["score", "--clips", "surgt_left", "--data", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "missing" in err[0]
+
+
+def test_a_cell_judged_at_several_positions_answers_for_the_nearest(tmp_path, capsys):
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps({"cells": {"clip": {"5": {"0": {"xy": [10.0, 10.0], "label": "v"}}}}}))
+    cells = audit._read_labels(labels)
+    assert audit._judged(cells, "clip", 5, 0, np.array([30.0, 10.0]), 640) is None
+    judged = tmp_path / "judged.json"
+    judged.write_text(json.dumps({"clip": {"5": {"0": {"xy": [30.0, 10.0], "label": "o"}}}}))
+    assert audit.main(["merge", str(judged), "--labels", str(labels)]) == 0
+    cells = audit._read_labels(labels)
+    assert audit._judged(cells, "clip", 5, 0, np.array([30.5, 10.0]), 640) == "o"
+    assert audit._judged(cells, "clip", 5, 0, np.array([10.5, 10.0]), 640) == "v"
+    judged.write_text(json.dumps({"clip": {"5": {"0": {"xy": [50.0, 10.0], "label": ""}}}}))
+    assert audit.main(["merge", str(judged), "--labels", str(labels)]) == 2     # a cell left unjudged
+    assert "not one of" in capsys.readouterr().err
