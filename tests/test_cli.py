@@ -169,3 +169,14 @@ def test_s3_options_from_the_command_line_are_checked(moving_video, tmp_path, ca
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and said in err[0], err
         assert not out.exists()
+
+
+def test_training_help_shows_the_defaults(capsys):
+    for sub, shown in (("train", ["(default: 2000)", "(default: 8)", "(default: 0.0004)"]),
+                       ("train-visibility", ["(default: 3000)", "(default: 64)"]),
+                       ("make-data", ["(default: 8)", "(default: 48)"])):
+        with pytest.raises(SystemExit):
+            main([sub, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert all(s in text for s in shown), (sub, text)
+        assert "(default: None)" not in text and "(default: False)" not in text

@@ -57,6 +57,17 @@ _learning_rate = _real(lambda v: math.isfinite(v) and v > 0, "a positive finite 
 _probability = _real(lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]")
 
 
+class _Defaults(argparse.HelpFormatter):
+    """Help lines that end with the option's default, unless it has none (None, a flag off)
+    or the line already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in text or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)".lstrip()
+
+
 OPTION_HELP = ("a tracker setting, repeatable, value in JSON: for the s3 trackers any S3Options field "
                "(e.g. appearance_lag=0, refind_frames=5; docs/usage.md), for lk its keywords (e.g. win_size=31)")
 
@@ -265,10 +276,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--disparity", choices=["s3", "sgbm"], help="--3d: disparity stage (default s3, the learned one)")
     e.set_defaults(func=cmd_evaluate)
 
-    m = sub.add_parser("make-data", help="generate synthetic surgical clips with exact ground truth (STIR layout)")
-    m.add_argument("out")
-    m.add_argument("--clips", type=_count(1), default=8)
-    m.add_argument("--frames", type=_count(1), default=48)
+    m = sub.add_parser("make-data", help="generate synthetic surgical clips with exact ground truth (STIR layout)",
+                       formatter_class=_Defaults)
+    m.add_argument("out", help="folder to write the clips into")
+    m.add_argument("--clips", type=_count(1), default=8, help="clips to generate")
+    m.add_argument("--frames", type=_count(1), default=48, help="frames per clip")
     m.add_argument("--size", type=parse_size, default=(1280, 1024), help="WxH (default 1280x1024)")
     m.add_argument("--seed", type=_count(0), default=1000, help=f"first seed; {seeds.RANGES}")
     m.add_argument("--points", type=_count(1), default=48, help="query points per clip")
@@ -276,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "STIR's calib.json and exact 3-D ground truth (mm)")
     m.set_defaults(func=cmd_make_data)
 
-    r = sub.add_parser("train", help="self-supervised training by contrastive random walks")
+    r = sub.add_parser("train", help="self-supervised training by contrastive random walks", formatter_class=_Defaults)
     r.add_argument("--data", nargs="+", required=True, help="videos, frame folders, STIR or SurgT folders")
     r.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
     r.add_argument("--stage", default="coarse", choices=["coarse", "fine"],
@@ -287,34 +299,34 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fine stage: probability that each view a cycle returns through gets specular highlights of its own")
     r.add_argument("--init", metavar="WEIGHTS", help="start from these weights (model.safetensors or a checkpoint of "
                                                      "the same stage): fine-tuning; ignored with --resume")
-    r.add_argument("--steps", type=_count(1), default=2000)
-    r.add_argument("--batch-size", type=_count(1), default=8)
+    r.add_argument("--steps", type=_count(1), default=2000, help="optimiser steps in all")
+    r.add_argument("--batch-size", type=_count(1), default=8, help="clips (coarse) or views (fine) per step")
     r.add_argument("--size", type=parse_size, help="WxH the network sees (default: the config's; fine: 640x512)")
     r.add_argument("--gap", type=_count(1), default=2, help="largest frame gap k of the t -> t+k -> t cycles")
-    r.add_argument("--lr", type=_learning_rate, default=4e-4)
-    r.add_argument("--seed", type=_count(0), default=0)
-    r.add_argument("--checkpoint-every", type=_count(1), default=100)
-    r.add_argument("--val-every", type=_count(0), default=250)
+    r.add_argument("--lr", type=_learning_rate, default=4e-4, help="peak learning rate (AdamW, warm-up then cosine)")
+    r.add_argument("--seed", type=_count(0), default=0, help="seed of every random draw (a run repeats exactly)")
+    r.add_argument("--checkpoint-every", type=_count(1), default=100, help="steps between checkpoints")
+    r.add_argument("--val-every", type=_count(0), default=250, help="steps between validations (0: never)")
     r.add_argument("--val-clips", type=_count(0), default=2, help=f"held-out synthetic clips (seeds {seeds.VALIDATION_START}+) to validate on")
     r.add_argument("--crop-bottom", type=_count(0), default=0, help="rows to drop at the bottom (a status bar)")
     r.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
-    r.add_argument("--device", choices=["cpu", "cuda"])
+    r.add_argument("--device", choices=["cpu", "cuda"], help="where to train (default: cuda when torch sees one)")
     r.set_defaults(func=cmd_train)
 
     d = VisibilityOptions(data=[], out="")
-    v = sub.add_parser("train-visibility",
+    v = sub.add_parser("train-visibility", formatter_class=_Defaults,
                        help="train the visibility classifier on unlabelled video (synthetic occluders)")
     v.add_argument("--data", nargs="+", required=True, help="videos, frame folders, STIR or SurgT folders")
     v.add_argument("--out", required=True, help="run folder (checkpoints, logs, TensorBoard)")
-    v.add_argument("--steps", type=int, default=d.steps)
-    v.add_argument("--batch-size", type=int, default=d.batch_size)
-    v.add_argument("--lr", type=float, default=d.lr)
+    v.add_argument("--steps", type=int, default=d.steps, help="optimiser steps in all")
+    v.add_argument("--batch-size", type=int, default=d.batch_size, help="patch pairs per step")
+    v.add_argument("--lr", type=float, default=d.lr, help="peak learning rate")
     v.add_argument("--patch-size", type=int, default=d.patch_size, help="patch side P, px (multiple of 8)")
     v.add_argument("--size", type=parse_size, default=(d.size[1], d.size[0]),
                    help=f"WxH working size frames are resized to (default {d.size[1]}x{d.size[0]})")
     v.add_argument("--crop-bottom", type=int, default=0, help="rows to drop at the bottom (a status bar)")
-    v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    v.add_argument("--seed", type=int, default=0, help="seed of every random draw (a run repeats exactly)")
+    v.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="steps between checkpoints")
     v.add_argument("--val-every", type=int, default=d.val_every, help="validate every N steps (0: never)")
     v.add_argument("--val-clips", type=int, default=d.val_clips,
                    help=f"held-out synthetic clips for validation (seeds {VAL_SEED}..)")
