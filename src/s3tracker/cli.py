@@ -135,9 +135,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         raise InputError(f"query {k} has t = {queries[k, 0]:g}, but only {len(result.tracks)} frames of "
                          f"{args.video} could be decoded")
     if fov is not None:            # points outside the field of view count as hidden
-        inside_fov = fov.contains(result.tracks)
-        result.visible &= inside_fov
-        result.visible_prob[~inside_fov] = 0.0
+        result.visible, result.visible_prob = fov.hide_outside(result.tracks, result.visible, result.visible_prob)
     with atomic_output(args.output) as tmp, open(tmp, "wb") as f:
         np.savez(f, tracks=result.tracks, visible=result.visible, visible_prob=result.visible_prob,
                  queries=queries.astype(np.float32),

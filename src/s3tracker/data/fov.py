@@ -58,6 +58,12 @@ class FieldOfView:
         out[ok] = self.region[yi[ok], xi[ok]]
         return out
 
+    def hide_outside(self, xy: np.ndarray, visible: np.ndarray, prob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points outside the region count as hidden: xy (..., 2) px, visible (...) bool and
+        visible_prob (...) float32 -> (visible, prob) with False / 0 where `contains` is False."""
+        inside = self.contains(xy)
+        return visible & inside, np.where(inside, prob, 0.0).astype(np.float32)
+
     def fraction(self) -> float:
         """Share of the frame inside the region (0..1)."""
         return float(self.region.mean())

@@ -187,8 +187,7 @@ def track_live(source: LiveSource, tracker, queries: np.ndarray, *, fov=None, ma
             t1 = time.perf_counter()
             prob = session.visible_prob
             if fov is not None:
-                inside_fov = fov.contains(xy)
-                vis, prob = vis & inside_fov, np.where(inside_fov, prob, 0.0).astype(np.float32)
+                vis, prob = fov.hide_outside(xy, vis, prob)
             latency = (t1 - rec.received_s) * 1000.0
             result = FrameResult(rec.t, rec.pts_s, xy, vis, prob, latency, rec.t - last_t - 1, rec.corrupt, rec.frame)
             last_t = rec.t
