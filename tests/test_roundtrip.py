@@ -192,6 +192,7 @@ def test_s3_options_reach_the_s3_trackers_only():
 
     opts = parse_options(["redetect_visible=false", "chain_step=4", "guess=velocity"])
     assert opts == {"redetect_visible": False, "chain_step": 4, "guess": "velocity"}
+    assert parse_options(["support=False", "fine=True", "x=None"]) == {"support": False, "fine": True, "x": None}
     assert rt.build_tracker("lk", opts).name == "lk"                                   # not taken: ignored
     tracker = rt.build_tracker("s3-lk", opts, device="cpu")
     assert not tracker.options.redetect_visible and tracker.options.chain_step == 4 and tracker.options.refine

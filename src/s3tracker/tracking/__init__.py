@@ -50,6 +50,9 @@ TRACKERS: dict[str, Callable[..., Tracker]] = {
 }
 
 
+PYTHON_WORDS = {"True": "true", "False": "false", "None": "null"}
+
+
 def tracker_names() -> list[str]:
     """The registered tracker names, in registration order."""
     return list(TRACKERS)
@@ -58,7 +61,8 @@ def tracker_names() -> list[str]:
 def parse_options(items: Sequence[str]) -> dict:
     """["redetect_visible=false", "chain_step=4"] -> {"redetect_visible": False, "chain_step": 4}:
     tracker options as the command line gives them (`track --option`, the benchmarks'
-    `--s3-options`); values in JSON, a bare word is a string. `InputError` for an item
+    `--s3-options`); values in JSON (Python's True, False and None too), a bare word is a
+    string. `InputError` for an item
     without "=" (whether the tracker takes the key and value, `make_tracker` says)."""
     out = {}
     for item in items:
@@ -66,7 +70,7 @@ def parse_options(items: Sequence[str]) -> dict:
         if not sep or not key:
             raise InputError(f"tracker options are KEY=VALUE (e.g. appearance_lag=0), got {item!r}")
         try:
-            out[key] = json.loads(value)
+            out[key] = json.loads(PYTHON_WORDS.get(value, value))
         except json.JSONDecodeError:
             out[key] = value
     return out
