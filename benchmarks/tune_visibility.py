@@ -23,6 +23,9 @@ low-pass off or doubled, and refinement on/off.
 `--sweep decision`: the reported flag's parts added one at a time from the decision
 before 2026-12-18 (`docs/visibility_real.md`), then its recent look (`appearance_lag`) and
 its way back (`refind_frames`) on either side of the default.
+`--sweep instruments` (with `--instrument-points`; seeds 904-911 are the first eight with an
+instrument in view at frame 0): keeping a point's own match against its neighbours'
+motion (`own_after`), scored on the instrument points apart.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
@@ -34,11 +37,12 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
 import torch
 
 from s3tracker.cli import parse_size
 from s3tracker.data.seeds import VALIDATION
-from s3tracker.data.synthetic import NUISANCES, disk_crf, render_clip
+from s3tracker.data.synthetic import NUISANCES, disk_crf, instrument_points, render_clip
 from s3tracker.eval.metrics import mean_metrics, stir_clip_distances, stir_summary, tapvid_metrics
 from s3tracker.tracking import make_tracker
 
@@ -108,7 +112,17 @@ DECISION_SETTINGS: list[tuple[str, str, dict]] = [
     ("back after 2 frames seen", "s3", {"refind_frames": 2, "cycle_override": False}),
     ("back after 5 frames seen", "s3", {"refind_frames": 5, "cycle_override": False}),
 ]
-SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS, "decision": DECISION_SETTINGS}
+INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
+    ("lk", "lk", {}),
+    ("s3 (defaults)", "s3", {}),
+    ("no neighbour support", "s3", {"support": False}),
+    ("no slip check", "s3", {"slip_threshold": 0.0}),
+    ("own motion after 2 slips", "s3", {"own_after": 2}),
+    ("own motion after 3 slips", "s3", {"own_after": 3}),
+    ("own motion after 5 slips", "s3", {"own_after": 5}),
+]
+SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS, "decision": DECISION_SETTINGS,
+          "instruments": INSTRUMENT_SETTINGS}
 
 
 def main() -> None:
@@ -125,6 +139,8 @@ def main() -> None:
                    help=f"render the clips without these ({', '.join(NUISANCES)})")
     p.add_argument("--raw", action="store_true", help="skip the H.264 round trip the evaluation clips go through")
     p.add_argument("--fine-checkpoint", help="fine-stage weights for the s3 rows (default: the packaged ones)")
+    p.add_argument("--instrument-points", action="store_true",
+                   help="also track points on the clips' instruments (`instrument_points`) and score them apart")
     args = p.parse_args()
     w, h = args.size
     seeds = range(args.first, args.first + args.clips)
@@ -142,7 +158,13 @@ def main() -> None:
     print(f"{args.clips} validation clips (seeds {seeds[0]}-{seeds[-1]}), {args.frames} frames at {w}x{h}, "
           f"{args.points} points each, {'raw' if args.raw else 'H.264 as on disk'}, without: {', '.join(args.without) or 'nothing'}; "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads\n")
-    print("| setting | OA | AJ | TAP-Vid δavg | STIR δavg | s |\n|---|---|---|---|---|---|")
+    extra = [instrument_points(c) if args.instrument_points else None for c in clips]
+    if args.instrument_points:
+        clips, extra = [c for c, e in zip(clips, extra) if len(e[0])], [e for e in extra if len(e[0])]
+        print(f"instrument points on {len(clips)} of the clips: {sum(len(e[0]) for e in extra)}\n")
+    head = "| setting | OA | AJ | TAP-Vid δavg | STIR δavg |" + (" instr. OA | instr. AJ | instr. δavg |" if
+                                                             args.instrument_points else "") + " s |"
+    print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
     for label, name, options in rows:
         options = dict(options)
         use_classifier = options.pop("classifier", True)
@@ -151,15 +173,23 @@ def main() -> None:
         tracker = make_tracker(name, **options)
         if not use_classifier:
             tracker.classifier = None
-        start, per_clip, dists = time.perf_counter(), [], []
-        for c in clips:
-            tracks, visible = tracker.track(c.frames, c.queries)
-            per_clip.append(tapvid_metrics(c.queries, c.tracks, c.visible, tracks, visible, w, h))
+        start, per_clip, per_instr, dists = time.perf_counter(), [], [], []
+        for c, e in zip(clips, extra):
+            n = len(c.queries)
+            queries = c.queries if e is None else np.concatenate([c.queries, e[0]])
+            tracks, visible = tracker.track(c.frames, queries)
+            per_clip.append(tapvid_metrics(c.queries, c.tracks, c.visible, tracks[:, :n], visible[:, :n], w, h))
+            if e is not None:
+                per_instr.append(tapvid_metrics(e[0], e[1], e[2], tracks[:, n:], visible[:, n:], w, h))
             end = c.visible[-1]
-            dists.append(stir_clip_distances(tracks[-1][end], c.tracks[-1][end], width=w))
+            dists.append(stir_clip_distances(tracks[-1, :n][end], c.tracks[-1][end], width=w))
         m = mean_metrics(per_clip)
-        print(f"| {label} | {m['occlusion_accuracy']:.3f} | {m['average_jaccard']:.3f} | {m['delta_avg']:.3f} | "
-              f"{stir_summary(dists)['delta_avg']:.3f} | {time.perf_counter() - start:.0f} |", flush=True)
+        row = (f"| {label} | {m['occlusion_accuracy']:.3f} | {m['average_jaccard']:.3f} | {m['delta_avg']:.3f} | "
+               f"{stir_summary(dists)['delta_avg']:.3f} |")
+        if per_instr:
+            i = mean_metrics(per_instr)
+            row += f" {i['occlusion_accuracy']:.3f} | {i['average_jaccard']:.3f} | {i['delta_avg']:.3f} |"
+        print(f"{row} {time.perf_counter() - start:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

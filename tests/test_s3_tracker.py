@@ -139,7 +139,7 @@ def test_cycle_check_flags_an_occluded_point_and_rollback_refinds_it():
 @pytest.mark.parametrize("options", [{"refind_every": 0}, {"max_anchors": -1}, {"support_sigma": 0},
                                      {"slip_threshold": -1}, {"milestone_every": -1}, {"chain_step": -1},
                                      {"antialias": -1}, {"redetect_every": -1}, {"consensus_tolerance": 0},
-                                     {"consensus_share": 1.5}])
+                                     {"consensus_share": 1.5}, {"own_after": -1}])
 def test_bad_rollback_support_and_milestone_options_are_refused(options):
     with pytest.raises(InputError):
         make_tracker("s3", **options)
@@ -395,6 +395,22 @@ def _tinted(frames: int = 24, width: int = 160, height: int = 128) -> np.ndarray
         f[..., 2] *= 1 - 0.5 * t / (frames - 1)
         out.append(f.astype(np.uint8))
     return np.stack(out)
+
+
+def test_with_own_after_a_point_on_an_instrument_keeps_its_own_matches():
+    from s3tracker.data.synthetic import instrument_points, render_clip
+
+    clip = render_clip(905, 16, 320, 256, points=16)            # a validation seed with an instrument in view
+    queries, truth, _ = instrument_points(clip)
+    both = np.concatenate([clip.queries, queries])
+    n = len(clip.queries)
+
+    def error(own_after):
+        tracks = make_tracker("s3", own_after=own_after).track(clip.frames, both).tracks
+        return np.linalg.norm(tracks[:, n:] - truth, axis=2).mean()
+
+    dragged, own = error(0), error(2)                             # the tissue drags them by default
+    assert own < dragged / 2 and own < 5
 
 
 def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():

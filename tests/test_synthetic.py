@@ -122,6 +122,21 @@ def test_visibility_false_under_instruments_and_outside():
     assert occluded > 0 and outside > 0
 
 
+def test_instrument_points_ride_their_instrument():
+    c = render_clip(905, 24, 320, 256, points=8)
+    queries, tracks, visible = synthetic.instrument_points(c)
+    assert len(queries) >= 9 and tracks.shape == (24, len(queries), 2) and visible.shape == (24, len(queries))
+    np.testing.assert_array_equal(queries[:, 1:], tracks[0])
+    assert (queries[:, 0] == 0).all()
+    r = np.floor(tracks + 0.5).astype(int)
+    t, i = np.nonzero(visible)
+    assert c.instrument_mask[t, r[t, i, 1], r[t, i, 0]].all()          # on an instrument wherever visible
+    assert np.abs(np.diff(tracks, axis=0)).max() > 1                     # and moving with it, not the tissue
+    off = render_clip(905, 4, 320, 256, points=8, nuisances=False)
+    q, tr, vis = synthetic.instrument_points(off)
+    assert q.shape == (0, 3) and tr.shape == (4, 0, 2) and vis.shape == (4, 0)
+
+
 def _centres(png):
     seg = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
     assert seg.dtype == np.uint8 and seg.ndim == 2 and set(np.unique(seg)) <= {0, 255}

@@ -45,11 +45,11 @@ import cv2
 import numpy as np
 
 from s3tracker.data import seeds
-from s3tracker.data.synthetic_scene import FPS, NUISANCES, Scene
+from s3tracker.data.synthetic_scene import FPS, NUISANCES, Instrument, Scene
 from s3tracker.data.video import VideoWriter, read_frames
 from s3tracker.errors import InputError
 
-__all__ = ["FPS", "NUISANCES", "SyntheticClip", "render_clip", "make_dataset", "blob_radius", "clip_id", "disk_crf"]
+__all__ = ["FPS", "NUISANCES", "SyntheticClip", "render_clip", "instrument_points", "make_dataset", "blob_radius", "clip_id", "disk_crf"]
 
 
 def clip_id(seed: int) -> str:
@@ -211,6 +211,44 @@ def render_clip(seed: int, frames: int, width: int, height: int, points: int = 4
     queries = np.concatenate([np.zeros((len(q), 1)), q], axis=1).astype(np.float32)
     return SyntheticClip(seed, left, right, queries, tracks.astype(np.float32), _visibility(scene, tracks),
                          masks, res, _stereo_calib(scene) if stereo else _calib(scene), scene)
+
+
+INSTRUMENT_OFFSETS = tuple((s, b) for s in (0.3, 0.5, 0.8) for b in (-0.5, 0.0, 0.5))
+"""Points on an instrument, (s, b) x its shaft radius: s behind the tip along the shaft, b
+across it: around the dark ring at s = 0.5, where the shaft has something to match."""
+
+
+def instrument_points(clip: SyntheticClip, margin: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points on the clip's instruments, with exact truth: for each instrument, the
+    `INSTRUMENT_OFFSETS` points that lie on it and at least `margin` x width inside the frame
+    at frame 0 -> (queries (M, 3) float32 (0, x, y); tracks (T, M, 2) float32 px: a point rides
+    its shaft, e + (length_t - s r) d_t + b r n_t, n the shaft's normal; visible (T, M) bool:
+    inside the frame and covered by no instrument drawn over its own). (0, 3), (T, 0, 2) and
+    (T, 0) when the clip has no instrument there (or instruments are switched off)."""
+    scene, T = clip.scene, len(clip.frames)
+    poses = [scene.instrument_poses(t) for t in range(T)]
+    tracks, visible = [], []
+    m = margin * scene.W
+    for k in range(len(poses[0])):
+        for s, b in INSTRUMENT_OFFSETS:
+            xy = np.empty((T, 2))
+            for t in range(T):
+                p = poses[t][k]
+                along, across = p.length - s * p.radius, b * p.radius
+                xy[t] = (p.ex + along * p.dx - across * p.dy, p.ey + along * p.dy + across * p.dx)
+            if not (m <= xy[0, 0] <= scene.W - 1 - m and m <= xy[0, 1] <= scene.H - 1 - m):
+                continue
+            r = np.floor(xy + 0.5).astype(np.float32)
+            inside = (r[:, 0] >= 0) & (r[:, 0] <= scene.W - 1) & (r[:, 1] >= 0) & (r[:, 1] <= scene.H - 1)
+            covered = np.array([any(Instrument.alpha(q, r[t, 0], r[t, 1]) > 0.5 for q in poses[t][k + 1:])
+                                for t in range(T)], bool)
+            tracks.append(xy)
+            visible.append(inside & ~covered)
+    if not tracks:
+        return np.zeros((0, 3), np.float32), np.zeros((T, 0, 2), np.float32), np.zeros((T, 0), bool)
+    tracks_a = np.stack(tracks, 1).astype(np.float32)
+    queries = np.concatenate([np.zeros((tracks_a.shape[1], 1)), tracks_a[0]], 1).astype(np.float32)
+    return queries, tracks_a, np.stack(visible, 1)
 
 
 def _h264(frames: np.ndarray, crf: int) -> np.ndarray:

@@ -61,6 +61,14 @@ per point:
    frame carries it to as closely (chained tracks drift apart, and that match corrects
    the drift). A point that leaves the frame is carried by its neighbours and
    searched for there on every frame; it is matched again once its match lands inside.
+   A point that does not move with the tissue (an instrument's tip that a user clicked) is
+   dragged along by all this; with `own_after` M (0: off, the default) a point whose sure
+   match was refused as a slip on M frames in a row, while those refused matches left its
+   neighbours' motion, moves on its own: it keeps its matches (searched for where its own
+   last move carries it) and carries no neighbour while they stay sure. It is off by default
+   because on the validation clips it costs the tissue as much as it gains the instruments
+   (`benchmarks/tune_visibility.py --sweep instruments --instrument-points`,
+   `docs/visibility_real.md`).
    Visibility does not steer chaining: a point judged hidden is matched like a visible one
    (on every validation set, letting the decision also move hidden points onto their
    neighbours' motion lost accuracy: `docs/fine_stage.md`); only rollback and re-detection
@@ -187,7 +195,8 @@ class S3Options:
     outweighs a failed cycle check). Neighbour support: support, support_sigma (x frame width),
     slip_threshold (fine samples; 0: no slip check), guess (where a visible point's fine
     search is centred: "coarse", its neighbours' coarse matches on this frame, or
-    "velocity", their moves on the previous one). Rollback (points without support):
+    "velocity", their moves on the previous one), own_after (frames in a row a sure match is
+    refused as a slip before the point moves on its own; 0: never). Rollback (points without support):
     refind_every (frames between re-finding tries per anchor, >= 1), max_anchors (anchor
     frames kept, >= 0). Re-detection from the query frame: redetect_every (frames between
     tries; 0: off), consensus_tolerance (coarse nodes), consensus_share (of a query frame's
@@ -223,6 +232,7 @@ class S3Options:
     appearance_lag: int = 8
     refind_frames: int = 3
     cycle_override: bool = True
+    own_after: int = 0
 
     def __post_init__(self):
         for f in fields(self):
@@ -231,9 +241,9 @@ class S3Options:
             if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, kind):
                 raise InputError(f"{f.name} must be {type(default).__name__}, got {value!r}")
         if self.refind_every < 1 or min(self.max_anchors, self.milestone_every, self.redetect_every,
-                                        self.appearance_lag, self.refind_frames) < 0:
+                                        self.appearance_lag, self.refind_frames, self.own_after) < 0:
             raise InputError("refind_every must be at least 1, max_anchors, milestone_every, redetect_every, "
-                             "appearance_lag and refind_frames at least 0")
+                             "appearance_lag, refind_frames and own_after at least 0")
         if not self.consensus_tolerance > 0 or not 0 < self.consensus_share <= 1:
             raise InputError("consensus_tolerance must be positive, consensus_share in (0, 1]")
         if not self.support_sigma > 0 or not min(self.slip_threshold, self.chain_step, self.antialias) >= 0:
@@ -358,6 +368,9 @@ class S3Session(OnlineSession):
         self.prob = np.zeros(n, np.float32) if self.opt.visibility else None    # (N,) `visible_prob`
         self.found = np.zeros(n, bool)                  # (N,) trusted by the query patch (steers recovery)
         self.streak = np.zeros(n, np.int64)             # (N,) frames in a row consistent and >= classifier_threshold
+        self.slips = np.zeros(n, np.int64)              # (N,) frames in a row a sure match was refused as a slip
+        self.slip_off = np.zeros((n, 2), np.float32)    # (N, 2) px, the first refused match's offset from the carry
+        self.own = np.zeros(n, bool)                    # (N,) moves on its own (`own_after`): keeps its matches
         self.image: torch.Tensor | None = None          # (1, 3, h, w) current frame at working size, [0, 1]
         self.frame: torch.Tensor | None = None          # (1, 3, H, W) current frame, [0, 1], low-passed (fine stage)
         self.qref = None                                # fine references at the query frames (N points)
@@ -523,7 +536,8 @@ class S3Session(OnlineSession):
     def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
         self.anchor_t[joining] = -1
         self.found[joining] = True
-        self.streak[joining] = 0
+        self.streak[joining] = self.slips[joining] = 0
+        self.own[joining] = False
         self.tracked[joining] = True
         self.velocity[joining] = 0.0
         if self.tk.fine is not None:
@@ -597,8 +611,13 @@ class S3Session(OnlineSession):
         weighted median: an instrument dragging some coarse matches does not drag the rest),
         and a point whose match leaves its neighbours' motion by more than `slip_threshold`
         samples has slipped onto a look-alike (or an occluder): it is put where they carry
-        it instead, and its chained reference stays where it was."""
-        guess = None
+        it instead, and its chained reference stays where it was. With `own_after` M, a
+        point whose match was consistent, at `classifier_threshold`, and refused as a slip on
+        M frames in a row moves on its own (an instrument's tip, which its tissue neighbours
+        would drag along): it keeps its matches, searched for where its own last move carries
+        it, and carries no neighbour, for as long as they stay consistent and at that
+        threshold."""
+        guess, own = None, self.own[idx]
         if self.opt.support:
             if self.opt.guess == "velocity" and self.tk.fine is not None:     # without it, the coarse
                 moved = old + self.velocity[idx]                             # matches are the motion
@@ -606,15 +625,35 @@ class S3Session(OnlineSession):
                 g0, g1 = pair()                                              # timed as its own sections
                 with self.timer("matching"):
                     moved = old + self._flow(g0, g1, old)
-            guess = self._carried(old, moved, np.ones(len(idx), bool), old)
+            guess = self._carried(old, moved, ~own, old)
+            guess[own] = old[own] + self.velocity[idx[own]]
         new, ok, prob = self._match(pair, self.prev_gray, gray, old, idx, guess=guess)
         on = inside(new, self.width, self.height)
         keep = on
         if self.opt.support and self.opt.slip_threshold > 0:
-            slip, pred = self._slipped(idx, old, new, on, self.direct)
+            slip, pred = self._slipped(idx, old, new, on & ~own, self.direct)
+            if self.opt.own_after:
+                sure = ok & (prob[:, 0] >= self.opt.classifier_threshold)
+                slip &= ~self._moves_on_its_own(idx, new - pred, slip & sure, sure)
             new[slip], keep = pred[slip], on & ~slip
         self._move_references(idx, keep)
         return new, on, ok, prob
+
+    def _moves_on_its_own(self, idx: np.ndarray, off: np.ndarray, refused: np.ndarray, sure: np.ndarray
+                          ) -> np.ndarray:
+        """Points idx (n,) whose match (sure (n,): consistent and at `classifier_threshold`)
+        stands off (n, 2) px from where their neighbours carry them, refused as a slip where
+        `refused` (n,) -> (n,) bool, moving on their own (`self.own` updated): one already so,
+        while sure; or one refused on `own_after` frames in a row whose refused matches have
+        moved more than the slip threshold against its neighbours since the first of them (a
+        look-alike on the tissue stays put against its neighbours; an instrument leaves them)."""
+        first = refused & (self.slips[idx] == 0)
+        self.slip_off[idx[first]] = off[first]
+        self.slips[idx] = np.where(refused, self.slips[idx] + 1, 0)
+        away = np.linalg.norm(off - self.slip_off[idx], axis=1) > self.opt.slip_threshold * self._sample_px()
+        own = sure & (self.own[idx] | ((self.slips[idx] >= self.opt.own_after) & away))
+        self.own[idx] = own
+        return own
 
     def _chain_off_frame(self, pair: LazyPair, gray: np.ndarray, idx: np.ndarray, old: np.ndarray,
                          t_old: np.ndarray, t_new: np.ndarray, t_on: np.ndarray
