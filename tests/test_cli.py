@@ -180,3 +180,17 @@ def test_training_help_shows_the_defaults(capsys):
         text = " ".join(capsys.readouterr().out.split())
         assert all(s in text for s in shown), (sub, text)
         assert "(default: None)" not in text and "(default: False)" not in text
+
+
+@pytest.mark.parametrize("command", ["train", "train-visibility"])
+def test_a_refused_training_run_leaves_no_empty_run_folder(command, tmp_path, capsys):
+    empty = tmp_path / "no_videos"
+    empty.mkdir()
+    out = tmp_path / "runs" / "mine"
+    assert main([command, "--data", str(empty), "--out", str(out), "--steps", "1"]) == 2
+    assert "no video found" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()                       # neither it nor the parent it made
+    kept = tmp_path / "existing"
+    kept.mkdir()
+    assert main([command, "--data", str(empty), "--out", str(kept), "--steps", "1"]) == 2
+    assert kept.is_dir()                                          # a folder that was there stays

@@ -170,6 +170,7 @@ def cmd_make_data(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from s3tracker.train.run import kept_only_if_used
     from s3tracker.train.trainer import TrainOptions, train
 
     size = None
@@ -182,12 +183,14 @@ def cmd_train(args: argparse.Namespace) -> int:
                         checkpoint_every=args.checkpoint_every, val_every=args.val_every, val_clips=args.val_clips,
                         crop_bottom=args.crop_bottom, resume=args.resume, device=args.device or "auto",
                         progress=sys.stderr.isatty())
-    path = train(opts)
+    with kept_only_if_used(args.out):
+        path = train(opts)
     print(f"weights: {path}")
     return 0
 
 
 def cmd_train_visibility(args: argparse.Namespace) -> int:
+    from s3tracker.train.run import kept_only_if_used
     from s3tracker.train.visibility import train_visibility
 
     opts = VisibilityOptions(data=args.data, out=args.out, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
@@ -195,7 +198,8 @@ def cmd_train_visibility(args: argparse.Namespace) -> int:
                              crop_bottom=args.crop_bottom, seed=args.seed, checkpoint_every=args.checkpoint_every,
                              val_every=args.val_every, val_clips=args.val_clips, threads=args.threads,
                              resume=args.resume, real_pairs=args.real_pairs, init=args.init)
-    path = train_visibility(opts)
+    with kept_only_if_used(args.out):
+        path = train_visibility(opts)
     print(f"weights: {path}")
     return 0
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
@@ -90,6 +91,23 @@ def restore_optimizer(opt: torch.optim.Optimizer, params: Iterable[torch.nn.Para
     sd = opt.state_dict()
     sd["state"] = state
     opt.load_state_dict(sd)
+
+
+@contextmanager
+def kept_only_if_used(out: str | Path):
+    """Run a training command whose run folder is `out`: if it fails (a refused input, an
+    interrupt) before writing anything there, the folders it created for `out` go too."""
+    out = Path(out)
+    created = [p for p in (out, *out.parents) if not p.exists()]       # deepest first
+    try:
+        yield
+    except BaseException:
+        for folder in created:
+            try:
+                folder.rmdir()
+            except OSError:                                             # not empty: keep it and above
+                break
+        raise
 
 
 class RunFolder:
