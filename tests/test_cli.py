@@ -182,6 +182,20 @@ def test_training_help_shows_the_defaults(capsys):
         assert "(default: None)" not in text and "(default: False)" not in text
 
 
+def test_track_and_evaluate_help_name_every_tracker_and_what_track_requires(capsys):
+    from s3tracker.tracking import tracker_names
+
+    for sub in ("track", "evaluate"):
+        with pytest.raises(SystemExit):
+            main([sub, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert all(name in text for name in tracker_names()) and "(default: s3)" in text, sub
+    with pytest.raises(SystemExit):
+        main(["track", "--help"])
+    usage = capsys.readouterr().out.splitlines()[0]
+    assert "(--output NPZ | --jsonl PATH)" in usage and "(--queries CSV | --grid N)" in usage
+
+
 @pytest.mark.parametrize("command", ["train", "train-visibility"])
 def test_a_refused_training_run_leaves_no_empty_run_folder(command, tmp_path, capsys):
     empty = tmp_path / "no_videos"

@@ -72,6 +72,21 @@ OPTION_HELP = ("a tracker setting, repeatable, value in JSON: for the s3 tracker
                "(e.g. appearance_lag=0, refind_frames=5; docs/usage.md), for lk its keywords (e.g. win_size=31)")
 
 
+def _tracker_arguments(p: argparse.ArgumentParser) -> None:
+    """--tracker and what the trackers take, for `track` and `evaluate`."""
+    from s3tracker.tracking import tracker_names
+
+    p.add_argument("--tracker", default="s3", metavar="NAME", help=f"one of {', '.join(tracker_names())}")
+    p.add_argument("--checkpoint", help="coarse model checkpoint (.safetensors) for the s3 trackers "
+                                        "(default: the packaged one)")
+    p.add_argument("--fine-checkpoint", help="fine-stage checkpoint (train --stage fine) for the s3 trackers "
+                                             "(default: the packaged one)")
+    p.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for the s3 trackers "
+                                                   "(default: the packaged one)")
+    p.add_argument("--device", choices=["cpu", "cuda"], help="device for the s3 trackers (default: cpu)")
+    p.add_argument("--option", action="append", metavar="KEY=VALUE", help=OPTION_HELP)
+
+
 def _tracker_options(args: argparse.Namespace) -> dict:
     """--checkpoint and --device, which only the model tracker takes, and every --option
     KEY=VALUE (`parse_options`; a key the tracker does not take is refused when it is made)."""
@@ -215,7 +230,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="s3tracker", description="Self-supervised point tracking for surgical video.")
     sub = p.add_subparsers(dest="command", required=True)
 
-    t = sub.add_parser("track", help="track query points through a video, a camera or a live stream")
+    t = sub.add_parser("track", help="track query points through a video, a camera or a live stream",
+                       formatter_class=_Defaults,
+                       usage="%(prog)s SOURCE (--queries CSV | --grid N) (--output NPZ | --jsonl PATH) [options]")
     t.add_argument("video", metavar="SOURCE",
                    help="video file, folder of numbered frames or STIR sequence folder; or live: camera:N, "
                         "/dev/videoN, a stream URL (rtsp/rtmp/udp/tcp/srt/http(s)://...) or - (standard input)")
@@ -223,17 +240,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--queries", help="CSV with header t,x,y (frame index, pixels) or JSON [[t,x,y],...]; on a "
                                      "live source t counts frames from the first one received")
     q.add_argument("--grid", type=_count(1), help="track an N x N grid of points starting at frame 0")
-    t.add_argument("--output", help="output .npz: tracks (T,N,2), visible (T,N), visible_prob (T,N), queries, "
-                                    "latency_ms, t (T,)")
+    t.add_argument("--output", metavar="NPZ", help="output .npz: tracks (T,N,2), visible (T,N), visible_prob "
+                                                   "(T,N), queries, latency_ms, t (T,); required unless --jsonl")
     t.add_argument("--overlay", help="also write an .mp4 with the tracked points drawn")
     t.add_argument("--jsonl", metavar="PATH", help="one JSON line per frame as it is tracked (- = standard output): "
                                                    "t, pts_s, latency_ms, skipped, corrupt, points [[x,y,visible,prob]]")
-    t.add_argument("--tracker", default="s3", help="s3 (default), lk, dis or zero")
-    t.add_argument("--checkpoint", help="model checkpoint (.safetensors) for --tracker s3")
-    t.add_argument("--fine-checkpoint", help="fine-stage checkpoint (train --stage fine) for --tracker s3")
-    t.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for --tracker s3")
-    t.add_argument("--device", choices=["cpu", "cuda"], help="device for --tracker s3 (default cpu)")
-    t.add_argument("--option", action="append", metavar="KEY=VALUE", help=OPTION_HELP)
+    _tracker_arguments(t)
     t.add_argument("--stereo", action="store_true",
                    help="3-D tracking of a STIR sequence (with right/ and calib.json) or a SurgT case: the npz adds "
                         "points_3d (T,N,3) mm in the left camera frame (NaN: no valid disparity), tracks_right, "
@@ -261,16 +273,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=cmd_track)
 
     e = sub.add_parser("evaluate", help="STIR protocol (and TAP-Vid where dense ground truth exists); "
-                                        "SurgT cases by their keypoints")
+                                        "SurgT cases by their keypoints", formatter_class=_Defaults)
     e.add_argument("dataset", help="folder holding STIR-layout clips (*/left*/seq*) or SurgT cases "
                                    "(calibration.yaml, gt_rectified_*.yaml)")
-    e.add_argument("--tracker", default="s3")
     e.add_argument("--json", required=True, help="output JSON; the STIRMetrics positions file is written beside it")
-    e.add_argument("--checkpoint")
-    e.add_argument("--fine-checkpoint")
-    e.add_argument("--visibility-checkpoint")
-    e.add_argument("--device", choices=["cpu", "cuda"])
-    e.add_argument("--option", action="append", metavar="KEY=VALUE", help=OPTION_HELP)
+    _tracker_arguments(e)
     e.add_argument("--max-clips", type=_count(1), help="evaluate only the first N clips")
     e.add_argument("--3d", dest="three_d", action="store_true",
                    help="stereo: the STIR 3-D protocol (mm) too, needs right/ and calib.json, writes "
