@@ -223,6 +223,13 @@ def test_udp_stream_tracks_like_the_file_then_stalls(clip, tmp_path, capsys):
     assert "the source stalled" in capsys.readouterr().out
 
 
+def test_the_summary_separates_tracking_time_from_latency_and_counts_frames_received(clip, tmp_path, capsys):
+    assert _track(str(clip["mp4"]), tmp_path / "f.npz", "--frames", "12") == 0
+    summary = capsys.readouterr().out
+    assert "12 of the 12 frames received tracked" in summary
+    assert "tracking " in summary and "ms a frame" in summary and "end-to-end latency" in summary
+
+
 def test_open_source_feeds_an_online_session(clip):
     """The live loop of docs/usage.md, on a TCP stream."""
     server = TcpServer(clip["chunks"])

@@ -431,11 +431,15 @@ class _Signals:
 def _summary(run: LiveTrack, args: argparse.Namespace) -> str:
     s = run.stats()
     lat = s["latency_ms"]
-    parts = [f"{len(run.queries)} points", f"{s['frames_tracked']} of {s['frames_received']} frames tracked"]
+    parts = [f"{len(run.queries)} points", f"{s['frames_tracked']} of the {s['frames_received']} frames received "
+                                           "tracked"]
     if args.realtime or s["frames_skipped"]:
         parts.append(f"{s['frames_skipped']} skipped ({100 * s['drop_rate']:.1f} %)")
+    if s["step_ms"]["median"] is not None:
+        parts.append(f"tracking {s['step_ms']['median']:.1f} ms a frame (median; P95 {s['step_ms']['p95']:.1f})")
     if lat["median"] is not None:
-        parts.append(f"latency median {lat['median']:.1f} ms, P95 {lat['p95']:.1f} ms")
+        parts.append(f"end-to-end latency, decoder to result, with any wait in the queue {lat['median']:.1f} ms "
+                     f"(median; P95 {lat['p95']:.1f})")
     if s["result_rate_hz"]:
         parts.append(f"{s['result_rate_hz']:.1f} results/s")
     target = args.output or args.jsonl
