@@ -208,3 +208,15 @@ def test_a_refused_training_run_leaves_no_empty_run_folder(command, tmp_path, ca
     kept.mkdir()
     assert main([command, "--data", str(empty), "--out", str(kept), "--steps", "1"]) == 2
     assert kept.is_dir()                                          # a folder that was there stays
+
+
+def test_every_option_of_every_command_has_a_help_line_that_shows_its_default():
+    import argparse
+
+    from s3tracker.cli import _Defaults, build_parser
+
+    commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
+    for name, parser in commands.items():
+        assert parser.formatter_class is _Defaults, name
+        bare = [a.dest for a in parser._actions if not a.help and not isinstance(a, argparse._HelpAction)]
+        assert not bare, (name, bare)
