@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from s3tracker.data.stereo import (project, read_stir_calibration, read_surgt_calibration, stir_calibration,
-                                   triangulate)
+from s3tracker.data.stereo import project, read_stir_calibration, stir_calibration, triangulate
+from s3tracker.data.surgt import read_surgt_calibration
 from s3tracker.errors import InputError
 
 K = [[1000.0, 0.0, 639.5], [0.0, 1000.0, 511.5], [0.0, 0.0, 1.0]]
@@ -130,3 +130,16 @@ def test_surgt_calibration_matches_surgt_maps(tmp_path):
     _surgt_yaml(p, T="[ -0.0041, 0.0, 0.0 ]")
     with pytest.raises(InputError, match="implausible"):
         read_surgt_calibration(p)
+
+
+def test_the_calibration_module_reads_no_dataset_layout():
+    """data/stereo.py (calibration, rectification, triangulation) sits under the dataset
+    readers (data/surgt.py, data/stir.py): they import it, never the reverse."""
+    import ast
+    from pathlib import Path
+
+    import s3tracker.data.stereo as stereo
+
+    imported = {n.module for n in ast.walk(ast.parse(Path(stereo.__file__).read_text()))
+                if isinstance(n, ast.ImportFrom) and n.module}
+    assert not imported & {"s3tracker.data.surgt", "s3tracker.data.stir"}

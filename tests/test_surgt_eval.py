@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from s3tracker.cli import main
-from s3tracker.data.stereo import read_surgt_calibration
-from s3tracker.data.surgt import read_surgt, write_case_from_stereo_clip
+from s3tracker.data.surgt import read_surgt, read_surgt_calibration, write_case_from_stereo_clip
 from s3tracker.data.synthetic import make_dataset
 from s3tracker.errors import InputError
 from s3tracker.eval.evaluate import evaluate

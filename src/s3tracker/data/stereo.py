@@ -37,7 +37,7 @@ import numpy as np
 from s3tracker.errors import InputError
 
 __all__ = ["StereoCalibration", "Rectification", "read_stir_calibration", "stir_calibration",
-           "read_surgt_calibration", "surgt_calibration", "triangulate", "project", "STIR_KEYS"]
+           "surgt_calibration", "triangulate", "project", "STIR_KEYS"]
 
 STIR_KEYS = ("leftcameramat", "rightcameramat", "leftdistortioncoeffs", "rightdistortioncoeffs", "rotation",
              "translation")
@@ -347,11 +347,3 @@ def surgt_calibration(cal: Mapping[str, np.ndarray], source: str = "calibration.
                              _distortion(source, "D1", cal["D1"]), _distortion(source, "D2", cal["D2"]),
                              _rotation(source, "R", cal["R"]), _matrix(source, "T", cal["T"], (3,)),
                              width, height, source)
-
-
-def read_surgt_calibration(path: str | os.PathLike, width: int | None = None,
-                           height: int | None = None) -> StereoCalibration:
-    """Read a SurgT calibration.yaml -> `StereoCalibration` (`InputError` in one line)."""
-    from s3tracker.data.surgt import read_calibration
-
-    return surgt_calibration(read_calibration(path), str(path), width, height)

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import yaml
 
+from s3tracker.data.stereo import StereoCalibration, stir_calibration, surgt_calibration
 from s3tracker.data.video import Video, VideoWriter, open_video
 from s3tracker.errors import InputError
 
@@ -114,6 +115,12 @@ def read_calibration(path: str | os.PathLike) -> dict[str, np.ndarray]:
         else:
             out[str(key)] = value
     return out
+
+
+def read_surgt_calibration(path: str | os.PathLike, width: int | None = None,
+                           height: int | None = None) -> StereoCalibration:
+    """Read a SurgT calibration.yaml -> `StereoCalibration` (`InputError` in one line)."""
+    return surgt_calibration(read_calibration(path), str(path), width, height)
 
 
 @dataclass
@@ -367,7 +374,6 @@ def write_case_from_stereo_clip(left_seq: str | os.PathLike, out: str | os.PathL
     `box` px square around its exact position in each view (the generator's views are
     rectified already), visible where it is visible in both views; no frame is difficult.
     Returns `out`."""
-    from s3tracker.data.stereo import stir_calibration
     from s3tracker.data.stir import read_stir_clip
 
     clip = read_stir_clip(left_seq)
