@@ -781,8 +781,8 @@ class S3Session(OnlineSession):
     def _due_anchors(self) -> list[int]:
         """Anchor frames, oldest first, whose points try re-finding on this frame: older than
         the previous frame, every `refind_every` frames after the anchor."""
-        return sorted({int(a) for a in self.anchor_t
-                       if 0 <= a < self.t - 1 and (self.t - a) % self.opt.refind_every == 0})
+        a = self.anchor_t
+        return np.unique(a[(a >= 0) & (a < self.t - 1) & ((self.t - a) % self.opt.refind_every == 0)]).tolist()
 
     def _refind(self, a: int, cur: Encoding, gray: np.ndarray) -> None:
         """Re-finding: the hidden points of anchor frame a, matched from it directly to this
@@ -859,7 +859,7 @@ class S3Session(OnlineSession):
     def _prune_anchors(self) -> None:
         """Anchors no point uses are dropped; beyond `max_anchors`, the oldest goes and its
         points stay on their chained tracks, hidden."""
-        used = set(int(v) for v in self.anchor_t[self.anchor_t >= 0])
+        used = set(np.unique(self.anchor_t[self.anchor_t >= 0]).tolist())
         for a in list(self.anchors):
             if a not in used:
                 del self.anchors[a]
