@@ -118,3 +118,18 @@ def test_exact_truth_ceiling_scores_the_true_end_points(clip, tmp_path):
     assert e["n_points"] == e3["n_points"] == len(stir_clip.start_points)
     assert e["delta_avg"] >= max(seen, c["delta_avg"]) and e["epe"] < min(c["epe"], 4 * 0.5 ** 0.5)  # blob rounding,
     assert e3["delta_avg"] >= seen and e3["epe"] < 2.0                                               # x4 to 1280 px
+
+
+def test_stereo_with_a_classical_tracker_loads_the_fine_stage_only_and_takes_device(clip, tmp_path, monkeypatch):
+    from s3tracker.tracking import s3
+
+    def no_tracker(*args, **kwargs):
+        raise AssertionError("a whole S3Tracker was loaded for the disparity")
+
+    monkeypatch.setattr(s3.S3Tracker, "__init__", no_tracker)
+    q = tmp_path / "q.csv"
+    q.write_text("t,x,y\n0,160,128\n")
+    out = tmp_path / "o.npz"
+    assert main(["track", str(clip), "--queries", str(q), "--output", str(out), "--stereo", "--tracker", "lk",
+                 "--device", "cpu"]) == 0
+    assert np.load(out)["points_3d"].shape == (3, 1, 3)

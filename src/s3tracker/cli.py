@@ -83,17 +83,21 @@ def _tracker_arguments(p: argparse.ArgumentParser) -> None:
                                              "(default: the packaged one)")
     p.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for the s3 trackers "
                                                    "(default: the packaged one)")
-    p.add_argument("--device", choices=["cpu", "cuda"], help="device for the s3 trackers (default: cpu)")
+    p.add_argument("--device", choices=["cpu", "cuda"],
+                   help="device for the s3 trackers and --stereo's learned disparity (default: cpu)")
     p.add_argument("--option", action="append", metavar="KEY=VALUE", help=OPTION_HELP)
 
 
 def _tracker_options(args: argparse.Namespace) -> dict:
-    """--checkpoint and --device, which only the model tracker takes, and every --option
-    KEY=VALUE (`parse_options`; a key the tracker does not take is refused when it is made)."""
+    """--checkpoint and --device, which only the model tracker takes (with --stereo, --device
+    serves the learned disparity too), and every --option KEY=VALUE (`parse_options`; a key
+    the tracker does not take is refused when it is made)."""
     from s3tracker.tracking import parse_options
 
     opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "device")
             if (v := getattr(args, k, None))}
+    if getattr(args, "stereo", False) and not args.tracker.startswith("s3"):
+        opts.pop("device", None)                 # the learned disparity's, `run_stereo_track` passes it on
     if opts and not args.tracker.startswith("s3"):
         raise InputError(f"--{'/--'.join(opts).replace('_', '-')} applies to the s3 trackers only")
     return {**opts, **parse_options(getattr(args, "option", None) or [])}

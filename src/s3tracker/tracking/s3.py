@@ -138,13 +138,14 @@ def _packaged(name: str) -> Path:
     return Path(str(resources.files("s3tracker") / "weights" / name))
 
 
-def _installed(name: str, what: str, off: str) -> Path:
-    """The packaged weights `name`; `InputError` if the installation lacks them (a tracker
-    without the stage is another tracker: `S3Options(off)` asks for it explicitly)."""
+def installed_weights(name: str, what: str, instead: str) -> Path:
+    """The packaged weights `name`; `InputError` if the installation lacks them, saying what
+    to do `instead` (a tracker without the stage is another tracker: it is asked for
+    explicitly, e.g. "run without it with S3Options(fine=False)")."""
     path = _packaged(name)
     if not path.is_file():
         raise InputError(f"the packaged {what} is missing from the installation ({path}): reinstall, give its "
-                         f"checkpoint, or run without it with S3Options({off})")
+                         f"checkpoint, or {instead}")
     return path
 
 
@@ -281,14 +282,16 @@ class S3Tracker(Tracker):
             from s3tracker.model.fine import FineMatcher, load_fine
 
             if fine_net is None:
-                fine_net = load_fine(fine_checkpoint or _installed(DEFAULT_FINE, "fine stage", "fine=False"),
-                                     self.device)
+                path = fine_checkpoint or installed_weights(DEFAULT_FINE, "fine stage",
+                                                            "run without it with S3Options(fine=False)")
+                fine_net = load_fine(path, self.device)
             self.fine = FineMatcher(fine_net, recentre=options.recentre)
         self.classifier = None
         if options.visibility:
             from s3tracker.model.visibility import load_visibility
 
-            path = visibility_checkpoint or _installed(DEFAULT_VISIBILITY, "visibility classifier", "visibility=False")
+            path = visibility_checkpoint or installed_weights(DEFAULT_VISIBILITY, "visibility classifier",
+                                                              "run without it with S3Options(visibility=False)")
             self.classifier = load_visibility(path, self.device)
 
     @classmethod

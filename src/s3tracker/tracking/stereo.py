@@ -231,13 +231,17 @@ class LearnedDisparity(DisparityStage):
                  gate: float = 3.0, block: int = 3, surface_tol: float = 4.0):
         import torch
 
-        from s3tracker.tracking.s3 import S3Tracker
+        if tracker is not None and getattr(tracker, "fine", None) is not None:
+            self.fine, self.device = tracker.fine, tracker.device
+        else:                                              # the fine network alone, not a whole tracker
+            from s3tracker.model.fine import FineMatcher, load_fine
+            from s3tracker.tracking.s3 import DEFAULT_FINE, installed_weights
 
-        if tracker is None or getattr(tracker, "fine", None) is None:
-            tracker = S3Tracker.load(device=device)
-        if tracker.fine is None:
-            raise InputError("the learned disparity needs the fine stage (weights/fine.safetensors)")
-        self.fine, self.device = tracker.fine, tracker.device
+            if device.startswith("cuda") and not torch.cuda.is_available():
+                raise InputError("--device cuda asked for, but torch sees no CUDA device")
+            path = installed_weights(DEFAULT_FINE, "fine stage", "use --disparity sgbm")
+            self.device = torch.device(device)
+            self.fine = FineMatcher(load_fine(path, self.device))
         self.max_disparity, self.lr_threshold, self.sample_step = max_disparity, lr_threshold, sample_step
         self.smoothing, self.gate, self.block, self.surface_tol = smoothing, gate, block, surface_tol
         self.prev: np.ndarray | None = None            # (N,) last valid column offsets, NaN = none
@@ -498,7 +502,7 @@ def run_stereo_track(args, tracker_options: dict) -> int:
     first = lambda: next(iter(src.pairs()))[0]
     queries, fov = prepare_queries(args, src.width, src.height, src.length, first)
     tracker = make_tracker(args.tracker, **tracker_options)
-    stereo = StereoTracker(tracker, src.rect, args.disparity or "s3", tracker_options.get("device", "cpu"))
+    stereo = StereoTracker(tracker, src.rect, args.disparity or "s3", args.device or "cpu")
     for out in filter(None, (args.output, args.overlay)):
         check_writable(out)
     res = stereo.track(src.pairs(), queries, total=src.length, progress=sys.stderr.isatty())
