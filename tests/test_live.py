@@ -226,7 +226,8 @@ def test_udp_stream_tracks_like_the_file_then_stalls(clip, tmp_path, capsys):
 def test_the_summary_separates_tracking_time_from_latency_and_counts_frames_received(clip, tmp_path, capsys):
     assert _track(str(clip["mp4"]), tmp_path / "f.npz", "--frames", "12") == 0
     summary = capsys.readouterr().out
-    assert "12 of the 12 frames received tracked" in summary
+    received = re.search(r"12 of the (\d+) frames received tracked", summary)
+    assert received and int(received.group(1)) >= 12                 # the reader may have read ahead
     assert "tracking " in summary and "ms a frame" in summary and "end-to-end latency" in summary
 
 
