@@ -241,6 +241,18 @@ def test_re_detection_serves_one_query_frame_per_try_in_turn(monkeypatch):
     assert [f for _, f in served] == [1, 0, 1, 0]
 
 
+def test_at_most_max_query_frames_keep_their_encoding_the_newest():
+    xs, ys = np.meshgrid(np.linspace(30, 130, 4), np.linspace(30, 100, 2))
+    grid = np.stack([xs.ravel(), ys.ravel()], 1)
+    q = np.concatenate([np.c_[np.full(8, t), grid + t] for t in range(5)])     # 8 points on each of frames 0-4
+    session = _trained(max_query_frames=3).online(q)
+    for frame in shifting(6, step=1.0):
+        session.step(frame)
+    assert sorted(session.query_enc) == [2, 3, 4]
+    with pytest.raises(InputError, match="max_query_frames"):
+        make_tracker("s3", max_query_frames=0)
+
+
 def test_a_visible_point_off_the_consensus_is_re_detected_only_with_redetect_visible():
     """A point knocked off its tissue that is still judged visible (here the checks cannot
     lose it: no forward-backward limit, no classifier floor) has left the motion its query

@@ -103,6 +103,9 @@ per point:
 At most `max_anchors` (2) anchor frames are kept (memory and time stay bounded, whatever
 the video's length); when more are needed, the points of the oldest anchor give up
 re-finding and stay on their chained tracks, hidden until these pass `refind_threshold`.
+Likewise at most `max_query_frames` (8) query frames keep their encoding for
+re-detection (a live session whose queries join on many frames); the oldest goes first,
+and its points are chained only from then on.
 The defaults were chosen on validation clips (seeds 900-905 at 1280x1024,
 `benchmarks/tune_visibility.py`; the support settings also on `endonerf_pulling.mp4` in
 `benchmarks/real_occlusion.py`; re-detection also on the round trip's validation warps,
@@ -202,7 +205,8 @@ class S3Options:
     frames kept, >= 0). Re-detection from the query frame: redetect_every (frames between
     tries; 0: off), consensus_tolerance (coarse nodes), consensus_share (of a query frame's
     points), redetect_visible (visible points that left the consensus are re-detected too,
-    not only hidden ones)."""
+    not only hidden ones), max_query_frames (query frames whose encodings are kept for it,
+    the newest, >= 1)."""
 
     visibility: bool = True
     fine: bool = True
@@ -234,6 +238,7 @@ class S3Options:
     refind_frames: int = 3
     cycle_override: bool = True
     own_after: int = 0
+    max_query_frames: int = 8
 
     def __post_init__(self):
         for f in fields(self):
@@ -241,10 +246,11 @@ class S3Options:
             kind = (int, float) if type(default) is float else type(default)
             if isinstance(value, bool) != isinstance(default, bool) or not isinstance(value, kind):
                 raise InputError(f"{f.name} must be {type(default).__name__}, got {value!r}")
-        if self.refind_every < 1 or min(self.max_anchors, self.milestone_every, self.redetect_every,
-                                        self.appearance_lag, self.refind_frames, self.own_after) < 0:
-            raise InputError("refind_every must be at least 1, max_anchors, milestone_every, redetect_every, "
-                             "appearance_lag, refind_frames and own_after at least 0")
+        if min(self.refind_every, self.max_query_frames) < 1 or min(
+                self.max_anchors, self.milestone_every, self.redetect_every, self.appearance_lag, self.refind_frames,
+                self.own_after) < 0:
+            raise InputError("refind_every and max_query_frames must be at least 1, max_anchors, milestone_every, "
+                             "redetect_every, appearance_lag, refind_frames and own_after at least 0")
         if not self.consensus_tolerance > 0 or not 0 < self.consensus_share <= 1:
             raise InputError("consensus_tolerance must be positive, consensus_share in (0, 1]")
         if not self.support_sigma > 0 or not min(self.slip_threshold, self.chain_step, self.antialias) >= 0:
@@ -564,6 +570,8 @@ class S3Session(OnlineSession):
             self.pending_t[joining] = self.t
         if self.opt.redetect_every and joining.sum() >= REDETECT_MIN_POINTS:
             self.query_enc[self.t] = self.prev
+            while len(self.query_enc) > self.opt.max_query_frames:       # memory stays bounded
+                del self.query_enc[min(self.query_enc)]
 
     @torch.inference_mode()
     def _advance(self, frame: np.ndarray) -> None:
