@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from roundtrip import CLIPS, save_report, set_threads  # noqa: E402
+from roundtrip import CLIPS, _fmt, save_report, set_threads  # noqa: E402
 from visibility_audit import DATA, load_clip, track_clip  # noqa: E402
 
 from s3tracker.data.fov import auto_fov, grid_in_mask  # noqa: E402
@@ -135,10 +135,6 @@ def evaluate(points: Sequence[InstrumentPoint], trackers: Sequence[str], grid: i
                 acc.append(part)
         report[tracker] = {"all": summary(*(np.concatenate(a) for a in pooled)), **rows}
     return report
-
-
-def _fmt(v: float | None) -> str:
-    return "-" if v is None or not np.isfinite(v) else f"{v:.3f}"
 
 
 def table(report: dict) -> str:

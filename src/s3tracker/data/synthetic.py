@@ -136,9 +136,14 @@ def _ground_truth(scene: Scene, points: int):
     return q, tracks, res
 
 
+def _rounded_inside(scene: Scene, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points (..., 2) px -> (their rounded pixels floor(p + 0.5) (..., 2), inside the frame (...))."""
+    r = np.floor(xy + 0.5)
+    return r, (r[..., 0] >= 0) & (r[..., 0] <= scene.W - 1) & (r[..., 1] >= 0) & (r[..., 1] <= scene.H - 1)
+
+
 def _visibility(scene: Scene, tracks: np.ndarray) -> np.ndarray:
-    r = np.floor(tracks + 0.5)
-    inside = (r[..., 0] >= 0) & (r[..., 0] <= scene.W - 1) & (r[..., 1] >= 0) & (r[..., 1] <= scene.H - 1)
+    _, inside = _rounded_inside(scene, tracks)
     occ = np.stack([scene.occluded(t, tracks[t]) for t in range(scene.T)])
     return inside & ~occ
 
@@ -174,8 +179,7 @@ def _stereo_truth(scene, tracks: np.ndarray, end: np.ndarray, start: np.ndarray)
     T = len(tracks)
     pts = np.stack([scene.points_3d(t, tracks[t]) for t in range(T)])
     right = np.stack([scene.right_of(t, tracks[t]) for t in range(T)])
-    r = np.floor(right + 0.5)
-    inside = (r[..., 0] >= 0) & (r[..., 0] <= scene.W - 1) & (r[..., 1] >= 0) & (r[..., 1] <= scene.H - 1)
+    _, inside = _rounded_inside(scene, right)
     occ = np.stack([scene.occluded_right(t, right[t]) for t in range(T)])
     return {"points_3d": pts.astype(np.float32), "tracks_right": right.astype(np.float32),
             "visible_right": inside & ~occ,
@@ -238,8 +242,8 @@ def instrument_points(clip: SyntheticClip, margin: float = 0.05) -> tuple[np.nda
                 xy[t] = (p.ex + along * p.dx - across * p.dy, p.ey + along * p.dy + across * p.dx)
             if not (m <= xy[0, 0] <= scene.W - 1 - m and m <= xy[0, 1] <= scene.H - 1 - m):
                 continue
-            r = np.floor(xy + 0.5).astype(np.float32)
-            inside = (r[:, 0] >= 0) & (r[:, 0] <= scene.W - 1) & (r[:, 1] >= 0) & (r[:, 1] <= scene.H - 1)
+            r, inside = _rounded_inside(scene, xy)
+            r = r.astype(np.float32)
             covered = np.array([any(Instrument.alpha(q, r[t, 0], r[t, 1]) > 0.5 for q in poses[t][k + 1:])
                                 for t in range(T)], bool)
             tracks.append(xy)

@@ -24,6 +24,14 @@ from s3tracker.model.network import S3Net
 FORMAT_VERSION = 1
 
 
+def torch_device(name: str) -> torch.device:
+    """The torch device `name` ("cpu", "cuda", "cuda:1"); `InputError` when CUDA is asked for
+    and torch sees none."""
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
 def save_checkpoint(path: str | os.PathLike, config: ModelConfig, model_state: dict[str, torch.Tensor],
                     kind: str = "s3net", extra: dict[str, torch.Tensor] | None = None,
                     meta: dict | None = None) -> Path:

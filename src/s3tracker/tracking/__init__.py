@@ -62,8 +62,8 @@ def parse_options(items: Sequence[str]) -> dict:
     """["redetect_visible=false", "chain_step=4"] -> {"redetect_visible": False, "chain_step": 4}:
     tracker options as the command line gives them (`track --option`, the benchmarks'
     `--s3-options`); values in JSON (Python's True, False and None too), a bare word is a
-    string. `InputError` for an item
-    without "=" (whether the tracker takes the key and value, `make_tracker` says)."""
+    string. `InputError` for an item without "=" (whether the tracker takes the key and
+    value, `make_tracker` says)."""
     out = {}
     for item in items:
         key, sep, value = item.partition("=")

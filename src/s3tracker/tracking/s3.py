@@ -123,7 +123,7 @@ import numpy as np
 import torch
 
 from s3tracker.errors import InputError
-from s3tracker.model.checkpoint import load_model
+from s3tracker.model.checkpoint import load_model, torch_device
 from s3tracker.model.matching import flow_at
 from s3tracker.model.network import S3Net
 from s3tracker.tracking.base import OnlineSession, Tracker, inside
@@ -278,10 +278,8 @@ class S3Tracker(Tracker):
                  fine_net: torch.nn.Module | None = None):
         if not isinstance(options, S3Options):
             raise InputError(f"options must be an S3Options, got {type(options).__name__}")
-        if device.startswith("cuda") and not torch.cuda.is_available():
-            raise InputError("--device cuda asked for, but torch sees no CUDA device")
         self.options = options
-        self.device = torch.device(device)
+        self.device = torch_device(device)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
         self.fine = None
         if options.fine:

@@ -234,14 +234,13 @@ class LearnedDisparity(DisparityStage):
         if tracker is not None and getattr(tracker, "fine", None) is not None:
             self.fine, self.device = tracker.fine, tracker.device
         else:                                              # the fine network alone, not a whole tracker
+            from s3tracker.model.checkpoint import torch_device
             from s3tracker.model.fine import FineMatcher, load_fine
             from s3tracker.tracking.s3 import DEFAULT_FINE, installed_weights
 
-            if device.startswith("cuda") and not torch.cuda.is_available():
-                raise InputError("--device cuda asked for, but torch sees no CUDA device")
-            path = installed_weights(DEFAULT_FINE, "fine stage", "use --disparity sgbm")
-            self.device = torch.device(device)
-            self.fine = FineMatcher(load_fine(path, self.device))
+            self.device = torch_device(device)
+            self.fine = FineMatcher(load_fine(installed_weights(DEFAULT_FINE, "fine stage", "use --disparity sgbm"),
+                                              self.device))
         self.max_disparity, self.lr_threshold, self.sample_step = max_disparity, lr_threshold, sample_step
         self.smoothing, self.gate, self.block, self.surface_tol = smoothing, gate, block, surface_tol
         self.prev: np.ndarray | None = None            # (N,) last valid column offsets, NaN = none

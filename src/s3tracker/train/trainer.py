@@ -21,6 +21,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
 from s3tracker.errors import InputError
+from s3tracker.model.checkpoint import torch_device
 from s3tracker.model.config import get_config
 from s3tracker.model.network import S3Net
 from s3tracker.train.frames import FrameBank
@@ -143,9 +144,7 @@ def _setup_distributed(device: str) -> tuple[int, int, torch.device]:
     local = int(os.environ.get("LOCAL_RANK", "0"))
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device cuda asked for, but torch sees no CUDA device")
-    dev = torch.device(f"cuda:{local}" if device.startswith("cuda") else "cpu")
+    dev = torch_device(f"cuda:{local}" if device.startswith("cuda") else "cpu")
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
