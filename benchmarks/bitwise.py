@@ -5,10 +5,12 @@
 
 For each commit C, the package of C's parent and of C (`git archive ... src`, weights
 included) each track the demo clip (`make demo`'s: one synthetic clip, seed 1000, 48
-frames at 640x512, a 10x10 grid) with every tracker of `--trackers`, and the npz files'
-`tracks` (T, N, 2) and `visible` (T, N) are compared bitwise (NaN equal to NaN). The clip
-is made once, by the working tree's package, so every commit sees the same frames.
-Prints a Markdown table; exits 1 when any pair differs.
+frames at 640x512) and every video of `--videos` (for example
+`../shared/data/endonerf_pulling.mp4`) with a 10x10 grid and every tracker of
+`--trackers`, and the npz files' `tracks` (T, N, 2) and `visible` (T, N) are compared
+bitwise (NaN equal to NaN). The clip is made once, by the working tree's package, so every
+commit sees the same frames. Prints a Markdown table (a column per video and tracker);
+exits 1 when any pair differs.
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("commits", nargs="*", default=REFACTORS, help="commits to check against their parents")
     p.add_argument("--trackers", nargs="+", default=["lk", "s3"])
+    p.add_argument("--videos", nargs="*", default=[], help="videos to track beside the demo clip")
     p.add_argument("--work", help="folder for the packages, clip and tracks (default: a temporary one)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -97,14 +100,17 @@ def main() -> int:
             subprocess.run([sys.executable, "-m", "s3tracker", "make-data", str(root / "data"), "--clips", "1",
                             "--frames", "48", "--size", "640x512", "--seed", "1000"], check=True,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        print("| commit | parent | subject | " + " | ".join(args.trackers) + " |")
-        print("|---|---|---|" + "---|" * len(args.trackers))
+        videos = {"demo": clip, **{Path(v).stem: Path(v).resolve() for v in args.videos}}
+        columns = [(v, name) for v in videos for name in args.trackers]
+        print("| commit | parent | subject | " + " | ".join(f"{v} {name}" for v, name in columns) + " |")
+        print("|---|---|---|" + "---|" * len(columns))
         failed = False
         for commit in args.commits:
             after, before = git("rev-parse", "--short=7", commit), git("rev-parse", "--short=7", f"{commit}^")
             cells = []
-            for name in args.trackers:
-                outs = [track(package(c, root), clip, name, root / f"{c}_{name}.npz") for c in (before, after)]
+            for v, name in columns:
+                outs = [track(package(c, root), videos[v], name, root / f"{c}_{v}_{name}.npz")
+                        for c in (before, after)]
                 cells.append(difference(*outs))
                 failed |= cells[-1] != "bitwise equal"
             subject = git("log", "-1", "--format=%s", after)[:60]
