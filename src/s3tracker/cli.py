@@ -121,6 +121,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     from s3tracker.tracking import make_tracker
     from s3tracker.tracking.live import prepare_queries, run_track, uses_stream_loop
     from s3tracker.tracking.overlay import write_overlay
+    from s3tracker.tracking.recorded import npz_arrays, track_recording
 
     if args.disparity and not args.stereo:
         raise InputError("--disparity applies to --stereo only")
@@ -147,18 +148,9 @@ def cmd_track(args: argparse.Namespace) -> int:
     tracker = make_tracker(args.tracker, **_tracker_options(args))
     for out in filter(None, (args.output, args.overlay)):
         check_writable(out)        # fail now, before tracking, if an output cannot be written
-    result = tracker.track(video, queries, progress=sys.stderr.isatty())
-    late = np.flatnonzero(queries[:, 0] >= len(result.tracks))
-    if len(late):                  # a truncated file decoded fewer frames than its index promised
-        k = int(late[0])
-        raise InputError(f"query {k} has t = {queries[k, 0]:g}, but only {len(result.tracks)} frames of "
-                         f"{args.video} could be decoded")
-    if fov is not None:            # points outside the field of view count as hidden
-        result.visible, result.visible_prob = fov.hide_outside(result.tracks, result.visible, result.visible_prob)
+    result = track_recording(tracker, video, queries, fov, progress=sys.stderr.isatty(), name=args.video)
     with atomic_output(args.output) as tmp, open(tmp, "wb") as f:
-        np.savez(f, tracks=result.tracks, visible=result.visible, visible_prob=result.visible_prob,
-                 queries=queries.astype(np.float32),
-                 latency_ms=result.latency_ms, t=np.arange(len(result.tracks), dtype=np.int64))
+        np.savez(f, **npz_arrays(result, queries))
     print(f"tracks: {args.output}  ({len(queries)} points, {len(result.tracks)} frames, "
           f"median {np.median(result.latency_ms):.1f} ms/frame)")
     if args.overlay:
