@@ -1,0 +1,90 @@
+"""The s3 tracker's settings, in groups: one per stage (docs/s3_tracker.md says what each
+stage does and how its defaults were chosen).
+
+    S3Options(refine=True, max_anchors=0)        # flat keywords, each sorted into its group
+    S3Options().neighbours.slip_threshold        # 3.0: each stage reads its own group
+
+Every group checks all of its fields; `S3Options` also refuses a setting that would do
+nothing with the switches given (`idle_options`), e.g. `own_after` with `support` off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from s3tracker.errors import InputError
+from s3tracker.tracking.s3.groups import (CoarseOptions, FineOptions, RedetectOptions, RefineOptions,
+                                          RollbackOptions, SupportOptions, VisibilityOptions)
+
+GROUPS = {"coarse": CoarseOptions, "fine_stage": FineOptions, "polish": RefineOptions,
+          "check": VisibilityOptions, "neighbours": SupportOptions, "rollback": RollbackOptions,
+          "redetection": RedetectOptions}
+FLAT = {f.name: group for group, cls in GROUPS.items() for f in fields(cls)}
+"""Flat keyword -> the group that holds it."""
+DEFAULTS = {f.name: f.default for cls in GROUPS.values() for f in fields(cls)}
+
+IDLE = [  # (names, when they do nothing: a test of the flat settings, why)
+    (("references", "fine_threshold", "recentre", "chain_step", "milestone_every", "antialias"),
+     lambda o: not o["fine"], "with fine off"),
+    (("max_refine", "lk"), lambda o: not o["refine"], "with refine off"),
+    (("cycle_threshold",), lambda o: o["fine"], "with the fine stage on (its forward-backward check replaces it)"),
+    (("fine_threshold", "cycle_threshold", "classifier_threshold", "refind_threshold", "appearance_lag",
+      "refind_frames", "cycle_override", "refind_every", "max_anchors"),
+     lambda o: not o["visibility"], "with visibility off"),
+    (("support_sigma", "slip_threshold", "guess", "own_after"), lambda o: not o["support"], "with support off"),
+    (("guess",), lambda o: not o["fine"], "with fine off (the velocity guess needs the fine stage)"),
+    (("own_after",), lambda o: o["slip_threshold"] == 0, "with slip_threshold 0"),
+    (("milestone_every",), lambda o: o["references"] == "direct", "with references 'direct'"),
+    (("redetect_every", "consensus_tolerance", "consensus_share", "redetect_visible", "max_query_frames"),
+     lambda o: not (o["fine"] and o["visibility"]), "without both the fine stage and visibility"),
+    (("consensus_tolerance", "consensus_share", "redetect_visible", "max_query_frames"),
+     lambda o: o["redetect_every"] == 0, "with redetect_every 0"),
+]
+
+
+def idle_options(flat: dict) -> list[str]:
+    """The settings of `flat` (flat keywords) given a value other than their default that
+    would do nothing with the other settings, each as 'name (with ...)'."""
+    merged = {**DEFAULTS, **flat}
+    out = []
+    for names, idle, why in IDLE:
+        if idle(merged):
+            out += [f"{n} ({why})" for n in names if n in flat and flat[n] != DEFAULTS[n]
+                    and not any(o.startswith(n + " ") for o in out)]
+    return out
+
+
+@dataclass(frozen=True, init=False)
+class S3Options:
+    """The s3 tracker's settings: a group per stage (`GROUPS`), built from flat keywords
+    (`S3Options(refine=True)`; every group field's name is a keyword) or from whole groups
+    (`S3Options(neighbours=SupportOptions(support=False))`). `InputError` for an unknown
+    keyword, a bad value, or a setting that would do nothing (`idle_options`)."""
+
+    coarse: CoarseOptions
+    fine_stage: FineOptions
+    polish: RefineOptions
+    check: VisibilityOptions
+    neighbours: SupportOptions
+    rollback: RollbackOptions
+    redetection: RedetectOptions
+
+    def __init__(self, **given):
+        unknown = sorted(set(given) - set(FLAT) - set(GROUPS))
+        if unknown:
+            raise InputError(f"the s3 trackers do not take these options: {unknown}")
+        flat = {k: v for k, v in given.items() if k in FLAT}
+        for name, cls in GROUPS.items():
+            group = given.get(name, cls())
+            if not isinstance(group, cls):
+                raise InputError(f"{name} must be a {cls.__name__}, got {type(group).__name__}")
+            mine = {k: v for k, v in flat.items() if FLAT[k] == name}
+            object.__setattr__(self, name, cls(**{**group.__dict__, **mine}))
+        idle = idle_options({k: v for k, v in self.flat().items() if v != DEFAULTS[k]})
+        if idle:
+            raise InputError("these s3 options would do nothing: " + ", ".join(idle))
+
+    def flat(self) -> dict:
+        """Every setting by its flat keyword."""
+        return {k: getattr(getattr(self, group), k) for k, group in FLAT.items()}
+

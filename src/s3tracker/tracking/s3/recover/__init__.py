@@ -1,0 +1,1 @@
+"""Recovery of lost points: rollback to an anchor frame, re-detection from the query frame."""

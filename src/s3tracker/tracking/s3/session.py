@@ -1,0 +1,203 @@
+"""The s3 tracker's online session: one frame = chain every point from the previous frame
+(propose, refine, verify, support), then recover lost points (rollback, re-detection).
+
+Visibility does not steer chaining: a point judged hidden is matched like a visible one;
+only rollback and re-detection move lost points elsewhere (docs/s3_tracker.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from s3tracker.errors import InputError
+from s3tracker.tracking.base import OnlineSession, inside
+from s3tracker.tracking.s3.frame import Frame, Geometry, LazyPair, Networks, read_frame
+from s3tracker.tracking.s3.match import Match, Matcher
+from s3tracker.tracking.s3.options import S3Options
+from s3tracker.tracking.s3.recover.redetect import Redetection
+from s3tracker.tracking.s3.recover.rollback import Anchors
+from s3tracker.tracking.s3.refine import FineMatch, FineStage
+from s3tracker.tracking.s3.support import OwnMotion, carried, has_support, slipped
+from s3tracker.tracking.s3.verify import Looks, ReportedFlag, hysteresis
+
+
+class S3Session(OnlineSession):
+    """Streaming state of the s3 tracker for one set of queries (`OnlineSession`), from its
+    networks and options."""
+
+    def __init__(self, nets: Networks, opt: S3Options, queries: np.ndarray):
+        super().__init__(queries)
+        n = len(self.queries)
+        self.nets, self.opt = nets, opt
+        self.geo: Geometry | None = None               # the video's scales, from its first frame
+        self.matcher: Matcher | None = None            # the matching stages (need the geometry)
+        self.prev: Frame | None = None                 # the previous frame
+        self.velocity = np.zeros((n, 2), np.float32)   # (N, 2) px, each point's last move on the frame
+        self.tracked = np.zeros(n, bool)               # (N,) on the frame: matched (else carried)
+        self.found = np.zeros(n, bool)                 # (N,) trusted by the query look (steers recovery)
+        self.prob = np.zeros(n, np.float32) if opt.check.visibility else None    # (N,) `visible_prob`
+        self.fine = FineStage(nets.fine, opt.fine_stage, nets.device, self.timer) if nets.fine is not None else None
+        self.looks = Looks(nets.classifier, opt.check, n) if nets.classifier is not None else None
+        self.flag = ReportedFlag(n, opt.check)
+        self.own = OwnMotion(n, opt.neighbours)
+        self.anchors = Anchors(n, opt.rollback)
+        self.redetection = Redetection(opt.redetection, opt.fine_stage.chain_step, opt.check.refind_threshold) \
+            if nets.fine is not None and opt.check.visibility else None
+
+    # ---- OnlineSession hooks ---------------------------------------------------------
+    def _read(self, frame: np.ndarray) -> Frame:
+        if self.geo is None:
+            self.geo = Geometry.of(self.nets, *frame.shape[:2])
+            self.matcher = Matcher(self.nets, self.opt, self.geo, self.fine, self.looks, self.timer)
+        elif frame.shape[:2] != (self.geo.height, self.geo.width):
+            raise InputError(f"frame {self.t} is {frame.shape[1]}x{frame.shape[0]}, the video's first "
+                             f"{self.geo.width}x{self.geo.height}")
+        return read_frame(frame, self.nets, self.geo, self.opt.fine_stage.antialias, self.timer)
+
+    def _observe(self, frame: np.ndarray) -> None:
+        self.prev = self._read(frame)
+
+    def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
+        idx = np.flatnonzero(joining)
+        self.anchors.anchor_t[joining] = -1
+        self.found[joining] = self.tracked[joining] = True
+        self.flag.streak[joining] = 0
+        self.own.join(joining)
+        self.velocity[joining] = 0.0
+        if self.fine is not None:
+            self.fine.join(self.prev.full, idx, self.xy[joining], len(self.queries))
+        if self.looks is not None:
+            self.looks.join(self.prev.image, idx, self.xy[joining], self.t, self.geo.width)
+        if self.redetection is not None:
+            self.redetection.join(self.t, self.prev.enc, len(idx))
+
+    @torch.inference_mode()
+    def _advance(self, frame: np.ndarray) -> None:
+        cur = self._read(frame)
+        idx, old, was_found, found = self._chain(cur)
+        if self.opt.check.visibility:
+            self._lose(idx, old, was_found, found)
+        for a in self.anchors.due(self.t):
+            self._refind(a, cur)
+        q = self.redetection.due(self.t) if self.redetection is not None else None
+        if q is not None:
+            self._redetect(q, cur)
+        self.anchors.prune()
+        self.prev = cur
+
+    # ---- chaining ----------------------------------------------------------------------
+    def _sigma(self) -> float:
+        return self.opt.neighbours.support_sigma * self.geo.width
+
+    def _chain(self, cur: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every started point from the previous frame to `cur`, positions and flags updated
+        in place -> (idx (n,) the points, old (n, 2) their previous positions, was_found (n,),
+        found (n,)). Points on the frame go first, those that left it after them."""
+        pair = LazyPair(self.nets.model, self.prev.enc, cur.enc, self.timer, "transformer")
+        idx = np.flatnonzero(self.started)
+        old = self.xy[idx].copy()
+        tracked, was_found, was_visible = self.tracked[idx], self.found[idx], self.visible[idx]
+        n = len(idx)
+        new, on, ok, prob = old.copy(), np.zeros(n, bool), np.zeros(n, bool), np.ones((n, 2), np.float32)
+        v, h = np.flatnonzero(tracked), np.flatnonzero(~tracked)
+        if len(v):
+            new[v], on[v], ok[v], prob[v] = self._chain_tracked(pair, cur, idx[v], old[v])
+        if len(h):
+            new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, cur, idx[h], old[h], old[v], new[v], on[v])
+        found = hysteresis(ok, prob[:, 0], was_found, self.opt.check)     # ok: on the frame and consistent
+        visible, reported = self.flag(idx, on, ok, prob[:, 1], was_visible)
+        if self.prob is not None:
+            self.prob[idx] = reported
+        if self.looks is not None:
+            self.looks.remember(idx, new, visible & (prob[:, 1] >= self.opt.check.refind_threshold), self.t,
+                                cur.image, self.geo.width)
+        moved = tracked & on
+        self.velocity[idx[moved]] = new[moved] - old[moved]
+        self.xy[idx], self.tracked[idx], self.found[idx], self.visible[idx] = new, on, found, visible
+        return idx, old, was_found, found
+
+    def _chain_tracked(self, pair: LazyPair, cur: Frame, idx: np.ndarray, old: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points idx at old (n, 2) on the frame -> (positions (n, 2), still on the frame (n,),
+        consistent (n,), probabilities (n, 2)). With support, the fine search is centred where
+        the neighbours' moves carry a point, and a slipped match is put there instead
+        (`support`); a point that moves on its own keeps its matches."""
+        s, own = self.opt.neighbours, self.own.own[idx]
+        guess = None
+        if s.support:
+            if s.guess == "velocity" and self.fine is not None:     # without it, the coarse
+                moved = old + self.velocity[idx]                    # matches are the motion
+            else:
+                moved = self.matcher.coarse(pair, old)
+            guess = carried(old, moved, ~own, old, self._sigma())
+            guess[own] = old[own] + self.velocity[idx[own]]
+        m = self.matcher.match(pair, self.prev.gray, cur, old, idx, guess=guess)
+        new, ok, prob = m.xy, m.ok, m.prob
+        on = keep = inside(new, self.geo.width, self.geo.height)
+        if s.support and s.slip_threshold > 0:
+            direct = m.fine.direct if m.fine is not None else np.zeros(len(idx), bool)
+            limit = s.slip_threshold * self.geo.sample_px
+            slip, pred = slipped(old, new, on & ~own, direct, self.queries[idx, 1:3].astype(np.float32),
+                                 self.query_t[idx], limit, self._sigma())
+            if s.own_after:
+                sure = ok & (prob[:, 0] >= self.opt.check.classifier_threshold)
+                slip &= ~self.own.update(idx, new - pred, slip & sure, sure, limit)
+            new[slip], keep = pred[slip], on & ~slip
+        self._move_references(idx, keep, m.fine)
+        return new, on, ok, prob
+
+    def _chain_off_frame(self, pair: LazyPair, cur: Frame, idx: np.ndarray, old: np.ndarray,
+                         t_old: np.ndarray, t_new: np.ndarray, t_on: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points idx at old (n, 2) that had left the frame, given the on-frame points' move
+        t_old -> t_new (k, 2) (t_on (k,): still on it) -> as `_chain_tracked`. With support,
+        each is carried by its neighbours and searched for there (the match counts once it
+        lands on the frame); without support nearby it is chained by its coarse match."""
+        guess = carried(t_old, t_new, t_on, old, self._sigma()) if self.opt.neighbours.support else None
+        m = self.matcher.match(pair, self.prev.gray, cur, old, idx, guess=guess)
+        new = m.xy
+        on = inside(new, self.geo.width, self.geo.height)
+        self._move_references(idx, on, m.fine)
+        if guess is not None:
+            away = np.isfinite(guess[:, 0]) & ~on
+            new[away] = guess[away]
+        return new, on, m.ok, m.prob
+
+    def _move_references(self, idx: np.ndarray, keep: np.ndarray, fine: FineMatch | None) -> None:
+        if fine is not None:
+            self.fine.move(idx, keep, fine, self.t, self.geo.sample_px)
+
+    # ---- recovery ----------------------------------------------------------------------
+    def _lose(self, idx: np.ndarray, old: np.ndarray, was_found: np.ndarray, found: np.ndarray) -> None:
+        """Points idx lost on this frame anchor at the previous one (at old (n, 2) px), unless
+        (with support) they have found neighbours, which keep carrying them."""
+        lost = was_found & ~found
+        if self.opt.neighbours.support and lost.any() and found.any():
+            lost[np.flatnonzero(lost)[has_support(self.xy[idx[lost]], self.xy[idx[found]], self._sigma())]] = False
+        self.anchors.lose(idx, old, lost, ~was_found & found, self.t, (self.prev.enc, self.prev.gray))
+
+    def _refind(self, a: int, cur: Frame) -> None:
+        """The points of anchor frame a, matched from it directly, are found where the match
+        passes the cycle check and `refind_threshold`."""
+        hid, xy, enc, gray = self.anchors.points(a)
+        pair = LazyPair(self.nets.model, enc, cur.enc, self.timer, "rollback transformer")
+        m: Match = self.matcher.match(pair, gray, cur, xy, hid, chained=False)
+        self._found(hid, m.ok & (m.prob[:, 0] >= self.opt.check.refind_threshold), m.xy, m.prob[:, 1], m.fine)
+
+    def _redetect(self, q: int, cur: Frame) -> None:
+        pts = np.flatnonzero(self.query_t == q)
+        r = self.redetection.run(q, cur, self.t, self.matcher, pts, self.queries[pts, 1:3].astype(np.float32),
+                                 self.xy[pts], self.found[pts])
+        if r is not None:
+            self.velocity[r.idx[r.sure]] = 0.0
+            self._found(r.idx, r.sure, r.xy, r.prob, r.fine)
+
+    def _found(self, idx: np.ndarray, sure: np.ndarray, xy: np.ndarray, prob: np.ndarray,
+               fine: FineMatch | None) -> None:
+        """Points idx[sure] are found at xy[sure] (xy (n, 2) px) with visibility probability
+        prob[sure]: visible there, off their anchors, chaining on from there."""
+        at = idx[sure]
+        self.xy[at], self.anchors.anchor_t[at], self.prob[at] = xy[sure], -1, prob[sure]
+        self.found[at] = self.visible[at] = self.tracked[at] = True
+        self._move_references(idx, sure, fine)

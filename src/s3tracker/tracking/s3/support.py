@@ -1,0 +1,103 @@
+"""Neighbour support: tissue moves smoothly, so the points tracked together carry each other.
+
+A point is carried where the weighted median of its neighbours' moves takes it (weights
+exp(-d^2 / 2 sigma^2), sigma = `support_sigma` x the frame width; a median ignores the few
+points an instrument drags along). A point whose match leaves that motion by more than
+`slip_threshold` samples has slipped (`slipped`); one refused so on `own_after` frames in a
+row while its refused matches move away from its neighbours moves on its own (`OwnMotion`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from s3tracker.tracking.s3.groups import SupportOptions
+
+SUPPORT_WEIGHT = 1.0
+"""A point has support when its neighbours' weights sum to at least this: about one
+neighbour within a sigma."""
+
+
+def support_weights(at: np.ndarray, src: np.ndarray, sigma: float) -> np.ndarray:
+    """(m, k) weights exp(-d^2 / 2 sigma^2) of points src (k, 2) px for points at (m, 2) px."""
+    return np.exp(-((at[:, None] - src[None]) ** 2).sum(-1) / (2 * sigma * sigma))
+
+
+def has_support(at: np.ndarray, src: np.ndarray, sigma: float) -> np.ndarray:
+    """(m,) bool: points at (m, 2) px have neighbours among src (k, 2) px."""
+    return support_weights(at, src, sigma).sum(1) >= SUPPORT_WEIGHT
+
+
+def carried(old: np.ndarray, new: np.ndarray, moved_ok: np.ndarray, at: np.ndarray, sigma: float,
+            exclude_self: bool = False, same: np.ndarray | None = None) -> np.ndarray:
+    """Where points at `at` (m, 2) px are carried by the move old -> new (k, 2) px of the
+    points with moved_ok (k,): at + the weighted median (per axis) of their displacements ->
+    (m, 2) px; NaN rows without support. `exclude_self`: at is old, and each point is
+    carried by the others only; `same` (m, k) bool: the pairs allowed to carry (all by
+    default)."""
+    out = np.full_like(at, np.nan)
+    if not moved_ok.any():
+        return out
+    src, disp = old[moved_ok], new[moved_ok] - old[moved_ok]
+    w = support_weights(at, src, sigma)
+    if exclude_self:
+        w[np.flatnonzero(moved_ok), np.arange(len(src))] = 0.0
+    if same is not None:
+        w = w * same[:, moved_ok]
+    for c in range(2):
+        order = np.argsort(disp[:, c])
+        cw = np.cumsum(w[:, order], axis=1)
+        med = np.minimum((cw < cw[:, -1:] / 2).sum(1), len(order) - 1)
+        out[:, c] = at[:, c] + disp[order, c][med]
+    out[w.sum(1) < SUPPORT_WEIGHT] = np.nan
+    return out
+
+
+def slipped(old: np.ndarray, new: np.ndarray, on: np.ndarray, direct: np.ndarray, start: np.ndarray,
+            query_t: np.ndarray, limit: float, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points moved old -> new (n, 2) px (on (n,): still on the frame; direct (n,): the
+    position is the direct match from the query frame; start (n, 2) px, query_t (n,): their
+    queries) -> (slipped (n,), where their neighbours' moves carry them (n, 2) px). A point
+    slips when its move leaves its neighbours' by more than `limit` px, unless its position
+    is a direct match that agrees as closely with its neighbours' motion since their query
+    frame (the same frame as its own): chained tracks drift apart, and the direct match that
+    brings one back leaves its neighbours' move on that frame without leaving the tissue."""
+    pred = carried(old, new, on, old, sigma, exclude_self=True)
+    slip = on & (np.linalg.norm(new - pred, axis=1) > limit)
+    if (slip & direct).any():
+        field = carried(start, new, on, start, sigma, exclude_self=True, same=query_t[:, None] == query_t[None])
+        slip &= ~(direct & (np.linalg.norm(new - field, axis=1) <= limit))
+    return slip, pred
+
+
+class OwnMotion:
+    """Which points move on their own (`own_after` M > 0): an instrument's tip, which its
+    tissue neighbours would drag along, keeps its own matches. State per point (N,): slips
+    (frames in a row a sure match was refused as a slip), slip_off (N, 2) px (the first
+    refused match's offset from the carry), own."""
+
+    def __init__(self, n: int, opt: SupportOptions):
+        self.opt = opt
+        self.slips = np.zeros(n, np.int64)
+        self.slip_off = np.zeros((n, 2), np.float32)
+        self.own = np.zeros(n, bool)
+
+    def join(self, joining: np.ndarray) -> None:
+        self.slips[joining] = 0
+        self.own[joining] = False
+
+    def update(self, idx: np.ndarray, off: np.ndarray, refused: np.ndarray, sure: np.ndarray, limit: float
+               ) -> np.ndarray:
+        """Points idx (n,) whose match (sure (n,): consistent and at `classifier_threshold`)
+        stands off (n, 2) px from where their neighbours carry them, refused as a slip where
+        `refused` (n,) -> (n,) bool, moving on their own: one already so, while sure; or one
+        refused on `own_after` frames in a row whose refused matches have moved more than
+        `limit` px against its neighbours since the first of them (a look-alike on the tissue
+        stays put against its neighbours; an instrument leaves them)."""
+        first = refused & (self.slips[idx] == 0)
+        self.slip_off[idx[first]] = off[first]
+        self.slips[idx] = np.where(refused, self.slips[idx] + 1, 0)
+        away = np.linalg.norm(off - self.slip_off[idx], axis=1) > limit
+        own = sure & (self.own[idx] | ((self.slips[idx] >= self.opt.own_after) & away))
+        self.own[idx] = own
+        return own

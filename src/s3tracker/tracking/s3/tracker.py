@@ -1,0 +1,109 @@
+"""The s3 tracker: its networks loaded from the packaged checkpoints (or given), and the
+registry's flat form `build`."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from s3tracker.errors import InputError
+from s3tracker.model.checkpoint import load_model, torch_device
+from s3tracker.model.network import S3Net
+from s3tracker.tracking.base import Tracker
+from s3tracker.tracking.s3.frame import Networks
+from s3tracker.tracking.s3.options import S3Options
+from s3tracker.tracking.s3.session import S3Session
+
+DEFAULT_CHECKPOINT = "s3_small.safetensors"
+DEFAULT_VISIBILITY = "visibility.safetensors"
+DEFAULT_FINE = "fine.safetensors"
+
+
+def packaged(name: str) -> Path:
+    """Where the installation keeps the weights `name` (which may be missing)."""
+    return Path(str(resources.files("s3tracker") / "weights" / name))
+
+
+def installed_weights(name: str, what: str, instead: str) -> Path:
+    """The packaged weights `name`; `InputError` if the installation lacks them, saying what
+    to do `instead` (a tracker without the stage is another tracker: it is asked for
+    explicitly, e.g. "run without it with S3Options(fine=False)")."""
+    path = packaged(name)
+    if not path.is_file():
+        raise InputError(f"the packaged {what} is missing from the installation ({path}): reinstall, give its "
+                         f"checkpoint, or {instead}")
+    return path
+
+
+def default_checkpoint() -> Path:
+    """The tracker checkpoint shipped in the package (trained by the recipe in docs/training.md)."""
+    path = packaged(DEFAULT_CHECKPOINT)
+    if not path.is_file():
+        raise InputError(f"the default checkpoint is missing from the installation: {path}")
+    return path
+
+
+class S3Tracker(Tracker):
+    """The model tracker. Everything after the checkpoint is keyword-only:
+
+        S3Tracker.load(device="cuda", options=S3Options(refine=True))
+
+    checkpoint: the coarse network (default: the packaged one); visibility_checkpoint,
+    fine_checkpoint: the classifier and the fine stage (default: the packaged ones); model,
+    fine_net: networks already in memory instead of the checkpoints."""
+
+    name = "s3"
+
+    def __init__(self, checkpoint: str | Path | None = None, *, device: str = "cpu",
+                 visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
+                 options: S3Options = S3Options(), model: S3Net | None = None,
+                 fine_net: torch.nn.Module | None = None):
+        if not isinstance(options, S3Options):
+            raise InputError(f"options must be an S3Options, got {type(options).__name__}")
+        self.options = options
+        self.device = torch_device(device)
+        self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
+        self.fine = None
+        if options.fine_stage.fine:
+            from s3tracker.model.fine import FineMatcher, load_fine
+
+            if fine_net is None:
+                path = fine_checkpoint or installed_weights(DEFAULT_FINE, "fine stage",
+                                                            "run without it with S3Options(fine=False)")
+                fine_net = load_fine(path, self.device)
+            self.fine = FineMatcher(fine_net, recentre=options.fine_stage.recentre)
+        self.classifier = None
+        if options.check.visibility:
+            from s3tracker.model.visibility import load_visibility
+
+            path = visibility_checkpoint or installed_weights(DEFAULT_VISIBILITY, "visibility classifier",
+                                                              "run without it with S3Options(visibility=False)")
+            self.classifier = load_visibility(path, self.device)
+
+    @classmethod
+    def load(cls, checkpoint: str | Path | None = None, *, device: str = "cpu",
+             visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
+             options: S3Options = S3Options()) -> "S3Tracker":
+        """From checkpoint files only (the packaged ones by default); the same keywords as
+        `S3Tracker(...)`, less the in-memory networks."""
+        return cls(checkpoint, device=device, visibility_checkpoint=visibility_checkpoint,
+                   fine_checkpoint=fine_checkpoint, options=options)
+
+    def networks(self) -> Networks:
+        return Networks(self.model, self.fine, self.classifier, self.device)
+
+    def online(self, queries: np.ndarray) -> S3Session:
+        return S3Session(self.networks(), self.options, queries)
+
+
+def build(checkpoint: str | Path | None = None, *, device: str = "cpu",
+          visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
+          **options) -> S3Tracker:
+    """The registry's (and `make_tracker`'s) flat form: `S3Tracker.load`'s keywords plus any
+    `S3Options` keyword (`build(refine=True, max_anchors=0)`); `InputError` for a keyword that
+    is neither."""
+    return S3Tracker.load(checkpoint, device=device, visibility_checkpoint=visibility_checkpoint,
+                          fine_checkpoint=fine_checkpoint, options=S3Options(**options))
