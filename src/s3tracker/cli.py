@@ -215,6 +215,15 @@ def cmd_train_visibility(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from s3tracker.model.onnx_export import export_onnx
+
+    manifest = export_onnx(args.onnx, checkpoint=args.checkpoint, fine_checkpoint=args.fine_checkpoint,
+                           visibility_checkpoint=args.visibility_checkpoint)
+    print(f"onnx: {args.onnx}  (encoder, pair, fine and visibility graphs, their configs, {manifest.name})")
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     """Usage errors end like every bad input: one line on stderr, exit status 2."""
 
@@ -343,6 +352,19 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--init", metavar="WEIGHTS", help="start from these classifier weights (fine-tuning), e.g. "
                                                      "src/s3tracker/weights/visibility.safetensors")
     v.set_defaults(func=cmd_train_visibility)
+
+    x = sub.add_parser("export", help="write the s3 tracker's networks as ONNX graphs, for ONNX Runtime "
+                                      "(needs the onnx extra; docs/onnx.md)", formatter_class=_Defaults)
+    x.add_argument("--onnx", required=True, metavar="DIR",
+                   help="folder to write (an earlier export there is replaced): encoder, pair, fine and "
+                        "visibility .onnx graphs, a .json config each, manifest.json with their sha256")
+    x.add_argument("--checkpoint", help="coarse model checkpoint (.safetensors) the encoder and pair graphs "
+                                        "come from (default: the packaged one)")
+    x.add_argument("--fine-checkpoint", help="fine-stage checkpoint the fine graph comes from (default: the "
+                                             "packaged one)")
+    x.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint the visibility graph comes "
+                                                   "from (default: the packaged one)")
+    x.set_defaults(func=cmd_export)
     return p
 
 
