@@ -86,10 +86,10 @@ def export_onnx(out: str | os.PathLike, checkpoint: str | os.PathLike | None = N
     sources = {"s3net": Path(checkpoint) if checkpoint else packaged_weights("s3net"),
                "fine": Path(fine_checkpoint) if fine_checkpoint else packaged_weights("fine"),
                "visibility": Path(visibility_checkpoint) if visibility_checkpoint else packaged_weights("visibility")}
-    net, fine, vis = load_model(sources["s3net"]), load_fine(sources["fine"]), load_visibility(sources["visibility"])
-    digests = {kind: checkpoint_sha256(path) for kind, path in sources.items()}
-    cases = _graph_cases(net, fine, vis)
-    with atomic_folder(out) as tmp:
+    with atomic_folder(out) as tmp:          # checks the output first: nothing is loaded for a bad one
+        net, fine, vis = load_model(sources["s3net"]), load_fine(sources["fine"]), load_visibility(sources["visibility"])
+        digests = {kind: checkpoint_sha256(path) for kind, path in sources.items()}
+        cases = _graph_cases(net, fine, vis)
         manifest = {"format": FORMAT_VERSION, "opset": OPSET, "versions": _versions(onnx), "graphs": {}}
         for name, (module, examples, sizes, config, extra) in cases.items():
             spec = GRAPHS[name]
