@@ -1,4 +1,4 @@
-"""The `s3tracker` command line: track, evaluate, make-data, train, train-visibility.
+"""The `s3tracker` command line: track, evaluate, make-data, train, train-visibility, serve.
 
 Every subcommand and its parsing live here; each command imports what it runs only when
 it runs, so `s3tracker --help` and `s3tracker track --tracker lk` never load torch."""
@@ -215,6 +215,17 @@ def cmd_train_visibility(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    from s3tracker.serve import serve
+    from s3tracker.tracking import tracker_names
+
+    if args.tracker not in tracker_names():
+        raise InputError(f"unknown tracker '{args.tracker}' (choose from: {', '.join(tracker_names())})")
+    serve(args.host, args.port, args.root, args.tracker, {"device": args.device} if args.device else {},
+          args.timeout)
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     from s3tracker.model.onnx_export import export_onnx
 
@@ -365,6 +376,18 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint the visibility graph comes "
                                                    "from (default: the packaged one)")
     x.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("serve", help="a local web page: click points on a video or a live stream and watch "
+                                     "them tracked (needs the serve extra)", formatter_class=_Defaults)
+    s.add_argument("--host", default="127.0.0.1", help="address to listen on (only this machine by default)")
+    s.add_argument("--port", type=_count(0), default=8000, help="port to listen on (0: any free one)")
+    s.add_argument("--root", metavar="FOLDER", help="videos under this folder can be opened by path in the page "
+                                                    "(default: uploads only)")
+    s.add_argument("--tracker", default="s3", metavar="NAME", help="the page's default tracker")
+    s.add_argument("--device", choices=["cpu", "cuda"], help="device for the s3 trackers (default: cpu)")
+    s.add_argument("--timeout", type=_positive_seconds, default=10.0, metavar="S",
+                   help="a live source that sends no frame for S s has stalled")
+    s.set_defaults(func=cmd_serve)
     return p
 
 
