@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import texture
+from conftest import load_benchmark, texture
 from s3tracker.cli import main
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_model, read_checkpoint, save_checkpoint
@@ -257,3 +257,16 @@ def test_the_tracker_on_the_onnx_runners_gives_the_torch_tracks(export_dir):
     got = tracker.track(clip.frames, queries)
     assert np.abs(got.tracks - ref.tracks).max() <= 0.05
     assert np.array_equal(got.visible, ref.visible)
+
+
+def test_speed_benchmark_prints_every_network(export_dir, tmp_path, monkeypatch, capsys):
+    bench = load_benchmark("onnx_speed")
+    out = tmp_path / "speed.json"
+    monkeypatch.setattr(sys, "argv", ["onnx_speed.py", "--export", str(export_dir), "--points", "3",
+                                      "--repeats", "2", "--warmup", "1", "--json", str(out)])
+    assert bench.main() == 0
+    table = capsys.readouterr().out
+    assert "| encoder (1, 3, 256, 320) |" in table and "| frame (" in table
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["network"].split()[0] for r in rows] == ["encoder", "pair", "fine", "fine", "visibility"]
+    assert all(r["torch_ms"] > 0 and r["onnxruntime_ms"] > 0 and r["max_abs_diff"] <= TOLERANCE for r in rows)
