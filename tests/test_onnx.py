@@ -263,7 +263,7 @@ def test_speed_benchmark_prints_every_network(export_dir, tmp_path, monkeypatch,
     bench = load_benchmark("onnx_speed")
     out = tmp_path / "speed.json"
     monkeypatch.setattr(sys, "argv", ["onnx_speed.py", "--export", str(export_dir), "--points", "3",
-                                      "--repeats", "2", "--warmup", "1", "--json", str(out)])
+                                      "--repeats", "1", "--warmup", "0", "--threads", "1", "--json", str(out)])
     assert bench.main() == 0
     table = capsys.readouterr().out
     assert "| encoder (1, 3, 256, 320) |" in table and "| frame (" in table
