@@ -323,7 +323,7 @@ async function onState(st) {
     if (job.kind === "live" && job.state === "running" && job.done) status(`live: ${job.done} frames tracked`);
     if (job.state !== "running" && S.jobKey !== `${job.kind}:${job.state}:${job.message}`) {
       S.jobKey = `${job.kind}:${job.state}:${job.message}`;
-      if (job.kind === "live") S.live.running = false;
+      if (job.kind === "live") { S.live.running = false; status(`live: ${job.done} frames tracked; ${job.state === "failed" ? "the source failed" : "stopped"}.`); }
       if (job.state === "failed") showMessage(job.message);
       else if (job.message) showMessage(job.message, "info");
       if (job.state === "done") { bar.value = bar.max; status("tracked: play it, scrub it, download it."); }
