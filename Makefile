@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DEMO   := outputs/demo
 
-.PHONY: demo test install dev clean
+.PHONY: demo test install dev browser clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,16 @@ demo: install
 
 test: dev
 	$(BIN)/python -m pytest
+
+# The browser the page's test drives (tests/test_serve_browser.py): Debian's chromium, as root.
+browser:
+	@if [ -x /usr/bin/chromium ]; then echo "browser: /usr/bin/chromium is installed"; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		echo "browser: installing Debian's chromium (apt-get)"; \
+		{ apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium >/dev/null && \
+		  echo "browser: installed $$(/usr/bin/chromium --version 2>/dev/null)"; } || \
+		echo "browser: apt-get could not install chromium: the browser test will be skipped"; \
+	else echo "browser: no /usr/bin/chromium, and not root with apt-get: the browser test will be skipped"; fi
 
 clean:
 	rm -rf $(VENV) outputs
