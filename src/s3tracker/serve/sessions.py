@@ -158,7 +158,8 @@ class LiveJob(_Job):
         with self._lock:
             self._ops.append(("drop", int(point_id)))
 
-    def _apply(self, session: DynamicSession, fov) -> None:
+    def _apply(self, session: DynamicSession) -> None:
+        """Add and drop the points the page asked for since the last frame."""
         with self._lock:
             ops, self._ops = self._ops, []
         for op, arg in ops:
@@ -187,7 +188,7 @@ class LiveJob(_Job):
             rows: list[tuple] = []
             self.session.changed()
             for rec in source.frames(self.cancelled.is_set):
-                self._apply(session, fov)
+                self._apply(session)
                 t0 = time.perf_counter()
                 out = session.step(rec.frame)
                 step_ms = (time.perf_counter() - t0) * 1000.0
