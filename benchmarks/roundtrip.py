@@ -415,12 +415,21 @@ def score(distances: list[np.ndarray], hidden: list[tuple[int, int]], latencies:
 def build_tracker(name: str, s3_options: dict | None = None, **options):
     """make_tracker(name) with those of `options` (e.g. device, fine_checkpoint; None: the
     tracker's default) that its constructor takes, and for the s3 trackers the `S3Options`
-    fields `s3_options` (`s3tracker.tracking.parse_options`)."""
+    fields `s3_options` (`s3tracker.tracking.parse_options`) that do something for that
+    variant (`idle_options`: e.g. `appearance_lag` is left out for `s3-novis`, said on stderr)."""
     given = {k: v for k, v in options.items() if v is not None}
     factory = TRACKERS.get(name)
     target = factory.resolve() if isinstance(factory, LazyFactory) else factory
     takes = inspect.signature(target).parameters if target is not None else {}
-    extra = s3_options if s3_options and name.startswith("s3") else {}
+    extra = dict(s3_options) if s3_options and name.startswith("s3") else {}
+    if extra:
+        from s3tracker.tracking.s3 import idle_options
+
+        idle = idle_options({**getattr(factory, "defaults", {}), **extra})
+        for key, why in idle.items():
+            if key in extra:
+                print(f"{name}: {key} left out ({why})", file=sys.stderr)
+                del extra[key]
     return make_tracker(name, **{k: v for k, v in given.items() if k in takes}, **extra)
 
 

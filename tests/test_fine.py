@@ -12,7 +12,7 @@ from s3tracker.model.fine import (FineConfig, FineMatcher, FineNet, sample_descr
                                   window_readout)
 from s3tracker.model.visibility import extract_patches
 from s3tracker.errors import InputError
-from s3tracker.tracking.s3 import DEFAULT_CHECKPOINT, DEFAULT_FINE, _packaged
+from s3tracker.tracking.s3 import DEFAULT_CHECKPOINT, DEFAULT_FINE, packaged as _packaged
 from s3tracker.train.local_cycle import fine_batch, local_cycle_loss, local_logits, local_views, valid_nodes
 from s3tracker.train.occlusions import add_highlights
 from s3tracker.train.trainer import TrainOptions, train

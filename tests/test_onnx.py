@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import load_benchmark, texture
+from conftest import load_benchmark, texture, write_moving_video
 from s3tracker.cli import main
 from s3tracker.errors import InputError
 from s3tracker.model.checkpoint import load_model, read_checkpoint, save_checkpoint
@@ -242,8 +242,9 @@ def test_atomic_folder_replaces_an_earlier_export_only_on_success(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_tracker_on_the_onnx_runners_gives_the_torch_tracks(export_dir):
-    """The runners drop into `S3Tracker` as its networks: tracks within 0.05 px of torch's."""
+def test_the_tracker_on_backend_onnxruntime_gives_the_torch_tracks(export_dir, tmp_path):
+    """backend="onnxruntime" runs the tracker on the runners: tracks within 0.05 px of torch's
+    on a short clip, the same flags; `track --backend onnxruntime --onnx DIR` likewise."""
     from s3tracker.data.queries import grid_queries
     from s3tracker.data.synthetic import render_clip
     from s3tracker.tracking.s3 import S3Tracker
@@ -251,12 +252,26 @@ def test_the_tracker_on_the_onnx_runners_gives_the_torch_tracks(export_dir):
     clip = render_clip(1000, 6, 320, 256, crf=18)
     queries = grid_queries(4, 320, 256)
     ref = S3Tracker.load().track(clip.frames, queries)
-    model, fine, classifier = _runners(export_dir)
-    tracker = S3Tracker(model=model, fine_net=fine)
-    tracker.classifier = classifier
+    tracker = S3Tracker.load(backend="onnxruntime", onnx=export_dir)
+    assert isinstance(tracker.model, OnnxS3Net) and isinstance(tracker.classifier, OnnxVisibilityNet)
     got = tracker.track(clip.frames, queries)
     assert np.abs(got.tracks - ref.tracks).max() <= 0.05
     assert np.array_equal(got.visible, ref.visible)
+    video, out = write_moving_video(tmp_path / "clip.mp4", frames=6), tmp_path / "t.npz"
+    assert main(["track", str(video), "--grid", "3", "--backend", "onnxruntime", "--onnx", str(export_dir),
+                 "--output", str(out)]) == 0
+    assert np.load(out)["tracks"].shape == (6, 9, 2)
+
+
+@pytest.mark.parametrize("extra, message", [(["--tracker", "lk", "--backend", "onnxruntime"], "s3 trackers only"),
+                                            (["--onnx", "DIR"], "onnxruntime' only"),
+                                            (["--backend", "onnxruntime", "--onnx", "MISSING"], "MISSING")])
+def test_a_backend_asked_for_wrongly_is_one_line_exit_2(extra, message, tmp_path, capsys):
+    video = write_moving_video(tmp_path / "v.mp4", frames=3)
+    extra = [str(tmp_path / e) if e in ("DIR", "MISSING") else e for e in extra]
+    assert main(["track", str(video), "--grid", "2", "--output", str(tmp_path / "o.npz"), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1 and not (tmp_path / "o.npz").exists()
 
 
 def test_speed_benchmark_prints_every_network(export_dir, tmp_path, monkeypatch, capsys):

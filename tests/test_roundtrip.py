@@ -186,7 +186,7 @@ def test_fine_checkpoint_reaches_the_s3_trackers_only(tmp_path: Path):
         rt.build_tracker("s3", device="cpu", fine_checkpoint=missing)
 
 
-def test_s3_options_reach_the_s3_trackers_only():
+def test_s3_options_reach_the_s3_trackers_only(capsys):
     from s3tracker.errors import InputError
     from s3tracker.tracking import parse_options
 
@@ -195,8 +195,12 @@ def test_s3_options_reach_the_s3_trackers_only():
     assert parse_options(["support=False", "fine=True", "x=None"]) == {"support": False, "fine": True, "x": None}
     assert rt.build_tracker("lk", opts).name == "lk"                                   # not taken: ignored
     tracker = rt.build_tracker("s3-lk", opts, device="cpu")
-    assert not tracker.options.redetect_visible and tracker.options.chain_step == 4 and tracker.options.refine
+    assert not tracker.options.redetection.redetect_visible and tracker.options.fine_stage.chain_step == 4 \
+        and tracker.options.polish.refine
     with pytest.raises(InputError, match="KEY=VALUE"):
         parse_options(["redetect_visible"])
     with pytest.raises(InputError, match="no_such_option"):
         rt.build_tracker("s3", {"no_such_option": 1})
+    novis = rt.build_tracker("s3-novis", {"appearance_lag": 0, "chain_step": 4}, device="cpu")
+    assert novis.options.check.appearance_lag == 8 and novis.options.fine_stage.chain_step == 4
+    assert "s3-novis: appearance_lag left out (with visibility off)" in capsys.readouterr().err

@@ -85,6 +85,11 @@ def _tracker_arguments(p: argparse.ArgumentParser) -> None:
                                                    "(default: the packaged one)")
     p.add_argument("--device", choices=["cpu", "cuda"],
                    help="device for the s3 trackers and --stereo's learned disparity (default: cpu)")
+    p.add_argument("--backend", choices=["torch", "onnxruntime"],
+                   help="what runs the s3 trackers' networks: torch, or ONNX Runtime's CPU provider (pip install "
+                        "-e '.[onnx]'; docs/onnx.md) (default: torch)")
+    p.add_argument("--onnx", metavar="DIR", help="--backend onnxruntime: the graphs of `s3tracker export --onnx "
+                                                 "DIR` (default: exported afresh into a temporary folder)")
     p.add_argument("--option", action="append", metavar="KEY=VALUE", help=OPTION_HELP)
 
 
@@ -94,7 +99,7 @@ def _tracker_options(args: argparse.Namespace) -> dict:
     the tracker does not take is refused when it is made)."""
     from s3tracker.tracking import parse_options
 
-    opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "device")
+    opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "device", "backend", "onnx")
             if (v := getattr(args, k, None))}
     if getattr(args, "stereo", False) and not args.tracker.startswith("s3"):
         opts.pop("device", None)                 # the learned disparity's, `run_stereo_track` passes it on

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+from importlib import resources
 from pathlib import Path
 
 import torch
@@ -22,6 +23,14 @@ from s3tracker.model.config import ModelConfig
 from s3tracker.model.network import S3Net
 
 FORMAT_VERSION = 1
+
+PACKAGED = {"s3net": "s3_small.safetensors", "fine": "fine.safetensors", "visibility": "visibility.safetensors"}
+"""The packaged weights of each checkpoint kind (`s3tracker/weights/`), the tracker's defaults."""
+
+
+def packaged(name: str) -> Path:
+    """Where the installation keeps the weights file `name` (which may be missing)."""
+    return Path(str(resources.files("s3tracker") / "weights" / name))
 
 
 def torch_device(name: str) -> torch.device:

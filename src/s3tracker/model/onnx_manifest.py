@@ -16,11 +16,11 @@ import importlib
 import json
 import os
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from types import ModuleType
 
 from s3tracker.errors import InputError
+from s3tracker.model.checkpoint import PACKAGED, packaged
 
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
@@ -60,9 +60,6 @@ GRAPHS: dict[str, GraphSpec] = {
                             {"logits": ("n",)}),
 }
 
-PACKAGED = {"s3net": "s3_small.safetensors", "fine": "fine.safetensors", "visibility": "visibility.safetensors"}
-"""The packaged weights of each checkpoint kind (`s3tracker/weights/`), the tracker's defaults."""
-
 FLAGS = {"s3net": "--checkpoint", "fine": "--fine-checkpoint", "visibility": "--visibility-checkpoint"}
 """The `s3tracker export` option that names each kind's checkpoint."""
 
@@ -70,7 +67,7 @@ FLAGS = {"s3net": "--checkpoint", "fine": "--fine-checkpoint", "visibility": "--
 def packaged_weights(kind: str) -> Path:
     """The packaged checkpoint of `kind` ("s3net", "fine", "visibility"); `InputError` if
     the installation lacks it."""
-    path = Path(str(resources.files("s3tracker") / "weights" / PACKAGED[kind]))
+    path = packaged(PACKAGED[kind])
     if not path.is_file():
         raise InputError(f"the packaged {kind} weights are missing from the installation ({path}): reinstall, "
                          "or give the checkpoint")

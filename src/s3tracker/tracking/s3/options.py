@@ -42,15 +42,14 @@ IDLE = [  # (names, when they do nothing: a test of the flat settings, why)
 ]
 
 
-def idle_options(flat: dict) -> list[str]:
+def idle_options(flat: dict) -> dict[str, str]:
     """The settings of `flat` (flat keywords) given a value other than their default that
-    would do nothing with the other settings, each as 'name (with ...)'."""
+    would do nothing with the other settings -> {name: why ("with fine off", ...)}."""
     merged = {**DEFAULTS, **flat}
-    out = []
+    out = {}
     for names, idle, why in IDLE:
         if idle(merged):
-            out += [f"{n} ({why})" for n in names if n in flat and flat[n] != DEFAULTS[n]
-                    and not any(o.startswith(n + " ") for o in out)]
+            out.update({n: why for n in names if n in flat and flat[n] != DEFAULTS[n] and n not in out})
     return out
 
 
@@ -82,7 +81,7 @@ class S3Options:
             object.__setattr__(self, name, cls(**{**group.__dict__, **mine}))
         idle = idle_options({k: v for k, v in self.flat().items() if v != DEFAULTS[k]})
         if idle:
-            raise InputError("these s3 options would do nothing: " + ", ".join(idle))
+            raise InputError("these s3 options would do nothing: " + ", ".join(f"{k} ({v})" for k, v in idle.items()))
 
     def flat(self) -> dict:
         """Every setting by its flat keyword."""

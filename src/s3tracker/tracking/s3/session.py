@@ -45,7 +45,6 @@ class S3Session(OnlineSession):
         self.redetection = Redetection(opt.redetection, opt.fine_stage.chain_step, opt.check.refind_threshold) \
             if nets.fine is not None and opt.check.visibility else None
 
-    # ---- OnlineSession hooks ---------------------------------------------------------
     def _read(self, frame: np.ndarray) -> Frame:
         if self.geo is None:
             self.geo = Geometry.of(self.nets, *frame.shape[:2])
@@ -86,7 +85,6 @@ class S3Session(OnlineSession):
         self.anchors.prune()
         self.prev = cur
 
-    # ---- chaining ----------------------------------------------------------------------
     def _sigma(self) -> float:
         return self.opt.neighbours.support_sigma * self.geo.width
 
@@ -168,7 +166,6 @@ class S3Session(OnlineSession):
         if fine is not None:
             self.fine.move(idx, keep, fine, self.t, self.geo.sample_px)
 
-    # ---- recovery ----------------------------------------------------------------------
     def _lose(self, idx: np.ndarray, old: np.ndarray, was_found: np.ndarray, found: np.ndarray) -> None:
         """Points idx lost on this frame anchor at the previous one (at old (n, 2) px), unless
         (with support) they have found neighbours, which keep carrying them."""

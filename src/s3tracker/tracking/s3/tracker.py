@@ -3,28 +3,21 @@ registry's flat form `build`."""
 
 from __future__ import annotations
 
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from s3tracker.errors import InputError
-from s3tracker.model.checkpoint import load_model, torch_device
+from s3tracker.model.checkpoint import PACKAGED, load_model, packaged, torch_device
 from s3tracker.model.network import S3Net
 from s3tracker.tracking.base import Tracker
 from s3tracker.tracking.s3.frame import Networks
 from s3tracker.tracking.s3.options import S3Options
 from s3tracker.tracking.s3.session import S3Session
 
-DEFAULT_CHECKPOINT = "s3_small.safetensors"
-DEFAULT_VISIBILITY = "visibility.safetensors"
-DEFAULT_FINE = "fine.safetensors"
-
-
-def packaged(name: str) -> Path:
-    """Where the installation keeps the weights `name` (which may be missing)."""
-    return Path(str(resources.files("s3tracker") / "weights" / name))
+DEFAULT_CHECKPOINT, DEFAULT_FINE, DEFAULT_VISIBILITY = PACKAGED["s3net"], PACKAGED["fine"], PACKAGED["visibility"]
+BACKENDS = ("torch", "onnxruntime")
 
 
 def installed_weights(name: str, what: str, instead: str) -> Path:
@@ -53,18 +46,31 @@ class S3Tracker(Tracker):
 
     checkpoint: the coarse network (default: the packaged one); visibility_checkpoint,
     fine_checkpoint: the classifier and the fine stage (default: the packaged ones); model,
-    fine_net: networks already in memory instead of the checkpoints."""
+    fine_net: networks already in memory instead of the checkpoints. backend "onnxruntime":
+    the networks run as ONNX graphs on ONNX Runtime's CPU provider (`s3tracker export
+    --onnx`; from the export in folder `onnx`, by default one made now in a temporary
+    folder), the tracking logic unchanged (docs/onnx.md)."""
 
     name = "s3"
 
     def __init__(self, checkpoint: str | Path | None = None, *, device: str = "cpu",
                  visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
                  options: S3Options = S3Options(), model: S3Net | None = None,
-                 fine_net: torch.nn.Module | None = None):
+                 fine_net: torch.nn.Module | None = None, backend: str = "torch", onnx: str | Path | None = None):
         if not isinstance(options, S3Options):
             raise InputError(f"options must be an S3Options, got {type(options).__name__}")
-        self.options = options
+        if backend not in BACKENDS:
+            raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if backend == "torch" and onnx is not None:
+            raise InputError("an ONNX export folder is read by backend 'onnxruntime' only")
+        if backend == "onnxruntime" and (model is not None or fine_net is not None):
+            raise InputError("networks in memory run on backend 'torch' only")
+        self.options, self.backend = options, backend
         self.device = torch_device(device)
+        if backend == "onnxruntime":
+            if self.device.type != "cpu":
+                raise InputError("backend 'onnxruntime' runs on the CPU: leave the device at cpu")
+            model, fine_net, classifier = _onnx_networks(onnx, checkpoint, fine_checkpoint, visibility_checkpoint)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
         self.fine = None
         if options.fine_stage.fine:
@@ -76,7 +82,9 @@ class S3Tracker(Tracker):
                 fine_net = load_fine(path, self.device)
             self.fine = FineMatcher(fine_net, recentre=options.fine_stage.recentre)
         self.classifier = None
-        if options.check.visibility:
+        if options.check.visibility and backend == "onnxruntime":
+            self.classifier = classifier
+        elif options.check.visibility:
             from s3tracker.model.visibility import load_visibility
 
             path = visibility_checkpoint or installed_weights(DEFAULT_VISIBILITY, "visibility classifier",
@@ -86,11 +94,12 @@ class S3Tracker(Tracker):
     @classmethod
     def load(cls, checkpoint: str | Path | None = None, *, device: str = "cpu",
              visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
-             options: S3Options = S3Options()) -> "S3Tracker":
+             options: S3Options = S3Options(), backend: str = "torch", onnx: str | Path | None = None
+             ) -> "S3Tracker":
         """From checkpoint files only (the packaged ones by default); the same keywords as
         `S3Tracker(...)`, less the in-memory networks."""
         return cls(checkpoint, device=device, visibility_checkpoint=visibility_checkpoint,
-                   fine_checkpoint=fine_checkpoint, options=options)
+                   fine_checkpoint=fine_checkpoint, options=options, backend=backend, onnx=onnx)
 
     def networks(self) -> Networks:
         return Networks(self.model, self.fine, self.classifier, self.device)
@@ -101,9 +110,30 @@ class S3Tracker(Tracker):
 
 def build(checkpoint: str | Path | None = None, *, device: str = "cpu",
           visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
-          **options) -> S3Tracker:
+          backend: str = "torch", onnx: str | Path | None = None, **options) -> S3Tracker:
     """The registry's (and `make_tracker`'s) flat form: `S3Tracker.load`'s keywords plus any
     `S3Options` keyword (`build(refine=True, max_anchors=0)`); `InputError` for a keyword that
     is neither."""
     return S3Tracker.load(checkpoint, device=device, visibility_checkpoint=visibility_checkpoint,
-                          fine_checkpoint=fine_checkpoint, options=S3Options(**options))
+                          fine_checkpoint=fine_checkpoint, options=S3Options(**options), backend=backend, onnx=onnx)
+
+
+def _onnx_networks(folder, checkpoint, fine_checkpoint, visibility_checkpoint) -> tuple:
+    """(coarse, fine, classifier) ONNX Runtime stand-ins from the export in `folder`, checked
+    against the checkpoints; with no folder, an export made now into a temporary folder
+    (removed when the process ends)."""
+    from s3tracker.model.onnx_runtime import OnnxFineNet, OnnxS3Net, OnnxVisibilityNet
+
+    if folder is None:
+        import atexit
+        import shutil
+        import tempfile
+
+        from s3tracker.model.onnx_export import export_onnx
+
+        root = Path(tempfile.mkdtemp(prefix="s3tracker-onnx-"))
+        atexit.register(shutil.rmtree, root, ignore_errors=True)
+        folder = root / "export"
+        export_onnx(folder, checkpoint, fine_checkpoint, visibility_checkpoint)
+    return (OnnxS3Net(folder, checkpoint), OnnxFineNet(folder, fine_checkpoint),
+            OnnxVisibilityNet(folder, visibility_checkpoint))

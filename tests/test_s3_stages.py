@@ -1,0 +1,77 @@
+"""The s3 tracker's stages one at a time: frame scales and low-pass, the anchor bank, the
+re-detection schedule, the visibility decisions, points that move on their own."""
+
+import cv2
+import numpy as np
+
+from s3tracker.tracking.s3.frame import low_pass
+from s3tracker.tracking.s3.groups import RedetectOptions, RollbackOptions, SupportOptions, VisibilityOptions
+from s3tracker.tracking.s3.recover.redetect import REDETECT_MIN_POINTS, Redetection
+from s3tracker.tracking.s3.recover.rollback import Anchors
+from s3tracker.tracking.s3.support import OwnMotion, has_support
+from s3tracker.tracking.s3.verify import ReportedFlag, hysteresis
+
+from conftest import texture
+
+
+def test_low_pass_blurs_only_where_samples_are_sparser_than_pixels():
+    frame = texture(40, 60, seed=1)
+    assert low_pass(frame, 1.0, 1.0) is frame and low_pass(frame, 2.0, 0.0) is frame
+    np.testing.assert_array_equal(low_pass(frame, 2.0, 1.0), cv2.GaussianBlur(frame, (0, 0), 3 ** 0.5))
+
+
+def test_anchors_are_tried_every_refind_every_frames_and_bounded():
+    a = Anchors(4, RollbackOptions(refind_every=2, max_anchors=1))
+    idx, old = np.arange(4), np.arange(8, dtype=np.float32).reshape(4, 2)
+    a.lose(idx, old, np.array([True, False, False, False]), np.zeros(4, bool), 5, ("enc4", "gray4"))
+    assert a.anchor_t.tolist() == [4, -1, -1, -1] and a.anchor_xy[0].tolist() == [0, 1]
+    assert a.due(5) == [] and a.due(6) == [4] and a.due(7) == []       # older than the previous frame, every 2
+    hid, xy, enc, gray = a.points(4)
+    assert hid.tolist() == [0] and (enc, gray) == ("enc4", "gray4")
+    a.lose(idx, old, np.array([False, True, False, False]), np.zeros(4, bool), 8, ("enc7", "gray7"))
+    a.prune()                                                          # two anchors, one kept: the newest
+    assert list(a.frames) == [7] and a.anchor_t.tolist() == [-1, 7, -1, -1]
+    a.lose(idx, old, np.zeros(4, bool), np.array([False, True, False, False]), 9, ("enc8", "gray8"))
+    a.prune()                                                          # found again: its anchor goes
+    assert a.anchor_t.tolist() == [-1] * 4 and not a.frames
+
+
+def test_re_detection_keeps_the_newest_query_frames_and_serves_them_in_turn():
+    r = Redetection(RedetectOptions(redetect_every=2, max_query_frames=2), chain_step=2.0, refind_threshold=0.97)
+    r.join(0, "e0", REDETECT_MIN_POINTS - 1)                           # too few points for a consensus
+    assert r.due(2) is None
+    for t in (1, 2, 3):
+        r.join(t, f"e{t}", REDETECT_MIN_POINTS)
+    assert sorted(r.query_enc) == [2, 3]
+    assert [r.due(t) for t in range(2, 9)] == [3, None, 2, None, 3, None, 2]
+
+
+def test_the_found_decision_has_hysteresis_and_the_reported_flag_comes_back_after_a_streak():
+    opt = VisibilityOptions(refind_frames=2, cycle_override=True)
+    ok = np.array([True, True, False, False])
+    prob = np.array([0.6, 0.6, 0.99, 0.3], np.float32)
+    assert hysteresis(ok, prob, np.array([True, False, True, True]), opt).tolist() == [True, False, False, False]
+    flag = ReportedFlag(4, opt)
+    on, hidden = np.ones(4, bool), np.zeros(4, bool)
+    vis, reported = flag(np.arange(4), on, ok, prob, hidden)
+    assert vis.tolist() == [False, False, True, False]                 # a sure look outweighs the failed check
+    assert reported.tolist() == [prob[0], prob[1], prob[2], 0.0]
+    vis, _ = flag(np.arange(4), on, ok, prob, hidden)
+    assert vis.tolist() == [True, True, True, False]                   # the second frame in a row at 0.5
+
+
+def test_a_point_moves_on_its_own_after_own_after_refusals_that_leave_its_neighbours():
+    own = OwnMotion(2, SupportOptions(own_after=2))
+    idx, sure = np.arange(2), np.ones(2, bool)
+    refused = np.ones(2, bool)
+    assert not own.update(idx, np.array([[10, 0], [10, 0]], np.float32), refused, sure, limit=3.0).any()
+    moved = own.update(idx, np.array([[20, 0], [11, 0]], np.float32), refused, sure, limit=3.0)
+    assert moved.tolist() == [True, False]        # the first left its neighbours, the second stayed put (a look-alike)
+    assert not own.update(idx, np.zeros((2, 2), np.float32), refused, np.zeros(2, bool), 3.0).any()  # unsure: off
+    own.join(np.array([True, True]))
+    assert not own.own.any() and not own.slips.any()
+
+
+def test_support_means_about_one_neighbour_within_a_sigma():
+    at = np.array([[0.0, 0.0]])
+    assert has_support(at, np.array([[0.0, 0.0]]), 10.0) and not has_support(at, np.array([[30.0, 0.0]]), 10.0)
