@@ -23,15 +23,15 @@ def test_low_pass_blurs_only_where_samples_are_sparser_than_pixels():
 def test_anchors_are_tried_every_refind_every_frames_and_bounded():
     a = Anchors(4, RollbackOptions(refind_every=2, max_anchors=1))
     idx, old = np.arange(4), np.arange(8, dtype=np.float32).reshape(4, 2)
-    a.lose(idx, old, np.array([True, False, False, False]), np.zeros(4, bool), 5, ("enc4", "gray4"))
+    a.lose(idx, old, old, np.array([True, False, False, False]), np.zeros(4, bool), None, 5, ("enc4", "gray4"))
     assert a.anchor_t.tolist() == [4, -1, -1, -1] and a.anchor_xy[0].tolist() == [0, 1]
     assert a.due(5) == [] and a.due(6) == [4] and a.due(7) == []       # older than the previous frame, every 2
     hid, xy, enc, gray = a.points(4)
     assert hid.tolist() == [0] and (enc, gray) == ("enc4", "gray4")
-    a.lose(idx, old, np.array([False, True, False, False]), np.zeros(4, bool), 8, ("enc7", "gray7"))
+    a.lose(idx, old, old, np.array([False, True, False, False]), np.zeros(4, bool), None, 8, ("enc7", "gray7"))
     a.prune()                                                          # two anchors, one kept: the newest
     assert list(a.frames) == [7] and a.anchor_t.tolist() == [-1, 7, -1, -1]
-    a.lose(idx, old, np.zeros(4, bool), np.array([False, True, False, False]), 9, ("enc8", "gray8"))
+    a.lose(idx, old, old, np.zeros(4, bool), np.array([False, True, False, False]), None, 9, ("enc8", "gray8"))
     a.prune()                                                          # found again: its anchor goes
     assert a.anchor_t.tolist() == [-1] * 4 and not a.frames
 

@@ -18,7 +18,7 @@ from s3tracker.tracking.s3.options import S3Options
 from s3tracker.tracking.s3.recover.redetect import Redetection
 from s3tracker.tracking.s3.recover.rollback import Anchors
 from s3tracker.tracking.s3.refine import FineMatch, FineStage
-from s3tracker.tracking.s3.support import OwnMotion, carried, has_support, slipped
+from s3tracker.tracking.s3.support import OwnMotion, carried, slipped
 from s3tracker.tracking.s3.verify import Looks, ReportedFlag, hysteresis
 
 
@@ -76,7 +76,8 @@ class S3Session(OnlineSession):
         cur = self._read(frame)
         idx, old, was_found, found = self._chain(cur)
         if self.opt.check.visibility:
-            self._lose(idx, old, was_found, found)
+            sigma = self._sigma() if self.opt.neighbours.support else None
+            self.anchors.lose(idx, old, self.xy[idx], was_found, found, sigma, self.t, (self.prev.enc, self.prev.gray))
         for a in self.anchors.due(self.t):
             self._refind(a, cur)
         q = self.redetection.due(self.t) if self.redetection is not None else None
@@ -119,8 +120,7 @@ class S3Session(OnlineSession):
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Points idx at old (n, 2) on the frame -> (positions (n, 2), still on the frame (n,),
         consistent (n,), probabilities (n, 2)). With support, the fine search is centred where
-        the neighbours' moves carry a point, and a slipped match is put there instead
-        (`support`); a point that moves on its own keeps its matches."""
+        the neighbours' moves carry a point, and a slipped match is put there instead (`support`); a point that moves on its own keeps its matches."""
         s, own = self.opt.neighbours, self.own.own[idx]
         guess = None
         if s.support:
@@ -165,14 +165,6 @@ class S3Session(OnlineSession):
     def _move_references(self, idx: np.ndarray, keep: np.ndarray, fine: FineMatch | None) -> None:
         if fine is not None:
             self.fine.move(idx, keep, fine, self.t, self.geo.sample_px)
-
-    def _lose(self, idx: np.ndarray, old: np.ndarray, was_found: np.ndarray, found: np.ndarray) -> None:
-        """Points idx lost on this frame anchor at the previous one (at old (n, 2) px), unless
-        (with support) they have found neighbours, which keep carrying them."""
-        lost = was_found & ~found
-        if self.opt.neighbours.support and lost.any() and found.any():
-            lost[np.flatnonzero(lost)[has_support(self.xy[idx[lost]], self.xy[idx[found]], self._sigma())]] = False
-        self.anchors.lose(idx, old, lost, ~was_found & found, self.t, (self.prev.enc, self.prev.gray))
 
     def _refind(self, a: int, cur: Frame) -> None:
         """The points of anchor frame a, matched from it directly, are found where the match

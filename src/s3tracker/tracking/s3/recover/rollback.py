@@ -13,6 +13,7 @@ import numpy as np
 
 from s3tracker.tracking.s3.frame import Encoding
 from s3tracker.tracking.s3.groups import RollbackOptions
+from s3tracker.tracking.s3.support import has_support
 
 
 class Anchors:
@@ -25,15 +26,19 @@ class Anchors:
         self.anchor_xy = np.zeros((n, 2), np.float32)
         self.frames: dict[int, tuple[Encoding, np.ndarray]] = {}
 
-    def lose(self, idx: np.ndarray, old: np.ndarray, lost: np.ndarray, back: np.ndarray, t: int,
-             prev: tuple[Encoding, np.ndarray]) -> None:
-        """Points idx[lost] (lost on frame t; old (n, 2) px their positions on frame t - 1,
-        `prev` that frame) anchor there; points idx[back] (found again on their chained
-        track) drop their anchors."""
+    def lose(self, idx: np.ndarray, old: np.ndarray, xy: np.ndarray, was_found: np.ndarray, found: np.ndarray,
+             sigma: float | None, t: int, prev: tuple[Encoding, np.ndarray]) -> None:
+        """Points idx lost on frame t (was_found & ~found; old (n, 2) px their positions on
+        frame t - 1, `prev` that frame; xy (n, 2) px now) anchor there, unless (support
+        sigma given) they have found neighbours, which keep carrying them; points found
+        again on their chained track drop their anchors."""
+        lost = was_found & ~found
+        if sigma is not None and lost.any() and found.any():
+            lost[np.flatnonzero(lost)[has_support(xy[lost], xy[found], sigma)]] = False
         if lost.any():
             self.frames[t - 1] = prev
             self.anchor_t[idx[lost]], self.anchor_xy[idx[lost]] = t - 1, old[lost]
-        self.anchor_t[idx[back]] = -1
+        self.anchor_t[idx[~was_found & found]] = -1
 
     def due(self, t: int) -> list[int]:
         """Anchor frames, oldest first, whose points try re-finding on frame t: older than
