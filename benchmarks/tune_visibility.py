@@ -51,7 +51,7 @@ SETTINGS: list[tuple[str, str, dict]] = [
     ("s3-novis", "s3-novis", {}),
     ("s3 (defaults)", "s3", {}),
     ("cycle check only", "s3", {"classifier": False}),
-    ("classifier only", "s3", {"cycle_threshold": float("inf"), "fine_threshold": float("inf")}),
+    ("classifier only", "s3", {"fine_threshold": float("inf")}),
     ("no rollback", "s3", {"max_anchors": 0}),
     ("forward-backward 1 sample", "s3", {"fine_threshold": 1.0}),
     ("forward-backward 4 samples", "s3", {"fine_threshold": 4.0}),
