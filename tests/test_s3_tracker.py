@@ -508,3 +508,29 @@ def test_a_missing_packaged_stage_is_an_error_not_a_weaker_tracker(missing, stag
         S3Tracker.load()
     off = {"fine": False} if stage == "fine stage" else {"visibility": False}
     assert S3Tracker.load(options=S3Options(**off))              # asked for explicitly: fine
+
+
+def test_with_the_polish_the_chained_reference_stands_where_the_point_is_reported():
+    """s3-lk: the Lucas-Kanade polish moves the fine match; the point chains on from the
+    reported (polished) position, not from the fine stage's (issue 25's defect)."""
+    session = _trained(refine=True, chain_step=0.0).online(np.array([[0, 50, 50], [0, 80, 64], [0, 110, 80]],
+                                                                       np.float64))
+    for t, frame in enumerate(shifting(6, step=1.5)):
+        xy, _ = session.step(frame)
+        if t:
+            np.testing.assert_array_equal(session.fine.cref.xy.numpy(), xy)
+
+
+def test_the_fine_check_at_another_position_measures_the_error_from_there():
+    tracker = _trained(visibility=False)
+    session = tracker.online(np.array([[0, 60, 60], [0, 90, 70]], np.float64))
+    frames = shifting(2, step=2.0)
+    session.step(frames[0])
+    cur = session._read(frames[1])
+    m = session.fine.match(np.arange(2), cur.full, np.float32([[62, 60], [92, 70]]), chained=True)
+    same = session.fine.at(m, cur.full, np.arange(2), m.xy)
+    np.testing.assert_allclose(same.fb, m.fb, atol=0.5 * session.geo.sample_px)
+    away = (m.xy[1:] + [0, 12]).astype(np.float32)                 # 12 px off: the check fails (2 samples)
+    off = session.fine.at(m, cur.full, np.array([1]), away)
+    assert off.fb[0] > 2 * session.geo.sample_px and np.array_equal(off.ref.xy.numpy(), away)
+

@@ -17,7 +17,7 @@ from s3tracker.model.matching import flow_at
 from s3tracker.tracking.base import SectionTimer, inside
 from s3tracker.tracking.s3.frame import Frame, Geometry, LazyPair, Networks
 from s3tracker.tracking.s3.options import S3Options
-from s3tracker.tracking.s3.refine import FineMatch, FineStage, polish
+from s3tracker.tracking.s3.refine import FineMatch, FineStage, merge, polish
 from s3tracker.tracking.s3.verify import Looks
 
 
@@ -60,7 +60,8 @@ class Matcher:
         """Points idx from `start` (n, 2) px in frame 0 of a pair (grey image gray0; the
         previous frame when `chained`, else an anchor) to `frame`. `guess` (n, 2) px, NaN rows
         allowed: where the fine stage searches instead of the coarse match (`pair` gives the
-        latter, only when needed)."""
+        latter, only when needed). With the polish, the points it moves are judged, and their
+        references taken, where it put them (`FineStage.at`)."""
         proposal = guess
         if proposal is None or not np.isfinite(proposal).all():
             flow = self.coarse(pair, start)
@@ -70,19 +71,30 @@ class Matcher:
             fine = self.fine.match(idx, frame.full, proposal, chained)
             proposal = fine.xy
         new = polish(gray0, frame.gray, start, proposal, self.opt.polish, self.geo, self.timer)
-        ok = inside(new, self.geo.width, self.geo.height)
-        prob = np.ones((len(new), 2), np.float32)
+        if fine is not None and new is not fine.xy:
+            moved = np.flatnonzero((new != fine.xy).any(1))
+            if len(moved):
+                fine = merge(fine, moved, self.fine.at(fine, frame.full, moved, new[moved]))
+        ok, prob = self.verify(pair, gray0, frame, start, idx, new, fine)
+        return Match(new, ok, prob, fine)
+
+    def verify(self, pair: LazyPair, gray0: np.ndarray, frame: Frame, start: np.ndarray, idx: np.ndarray,
+               xy: np.ndarray, fine: FineMatch | None) -> tuple[np.ndarray, np.ndarray]:
+        """Points idx that moved from `start` (n, 2) px to xy (n, 2) px of `frame` (fine: the
+        fine stage's result at xy) -> (consistent (n,) bool, probabilities (n, 2))."""
+        ok = inside(xy, self.geo.width, self.geo.height)
+        prob = np.ones((len(xy), 2), np.float32)
         check = self.opt.check
         if not check.visibility:
-            return Match(new, ok, prob, fine)
+            return ok, prob
         with self.timer("visibility"):
             if fine is not None:
                 ok &= fine.fb <= self.opt.fine_stage.fine_threshold * self.geo.sample_px
             else:
                 g0, g1 = pair()
-                back = polish(frame.gray, gray0, new, new + self.flow((g1, g0), new), self.opt.polish, self.geo,
+                back = polish(frame.gray, gray0, xy, xy + self.flow((g1, g0), xy), self.opt.polish, self.geo,
                               self.timer)
                 ok &= np.linalg.norm(back - start, axis=1) * self.geo.work_scale <= check.cycle_threshold
             if self.looks is not None and len(idx):
-                prob = self.classify(idx, new, frame)
-        return Match(new, ok, prob, fine)
+                prob = self.classify(idx, xy, frame)
+        return ok, prob

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import torch
 
+from s3tracker.model.fine import Reference
 from s3tracker.tracking.base import SectionTimer
 from s3tracker.tracking.s3.frame import Geometry
 from s3tracker.tracking.s3.groups import FineOptions, RefineOptions
@@ -27,12 +28,15 @@ from s3tracker.tracking.s3.groups import FineOptions, RefineOptions
 class FineMatch(NamedTuple):
     """The fine stage's result for n points: xy (n, 2) float32 px; fb (n,) px, the forward-
     backward error; direct (n,) bool, the direct match won; ref, each point's reference at
-    xy in this frame (for `FineStage.move`)."""
+    xy in this frame (for `FineStage.move`); refs, the candidates' references (each n
+    points) and chosen (n,) long, the one each point's match came from (for `FineStage.at`)."""
 
     xy: np.ndarray
     fb: np.ndarray
     direct: np.ndarray
-    ref: object
+    ref: Reference
+    refs: list[Reference]
+    chosen: torch.Tensor
 
 
 class FineStage:
@@ -71,7 +75,21 @@ class FineStage:
         with self.timer("fine"):
             xy, fb, _, chosen, ref = self.matcher.match(refs, full, self._tensor(guess))
         return FineMatch(xy.cpu().numpy().astype(np.float32), fb.cpu().numpy(),
-                         (chosen.cpu().numpy() == 0) & direct, ref)
+                         (chosen.cpu().numpy() == 0) & direct, ref, refs, chosen)
+
+    @torch.inference_mode()
+    def at(self, m: FineMatch, full: torch.Tensor, which: np.ndarray, xy: np.ndarray) -> FineMatch:
+        """m's points `which` (k,) judged at other positions xy (k, 2) px (the polish's, or
+        where their neighbours carry a slipped point): their forward-backward error from
+        there into the reference each match came from, and their references there."""
+        w = self._tensor(which)
+        ar = torch.arange(len(which), device=self.device)
+        source = Reference(*(torch.stack([getattr(r, f)[w] for r in m.refs])[m.chosen[w], ar]
+                             for f in ("desc", "fmap", "centre", "xy")))
+        with self.timer("fine"):
+            here = self.matcher.reference(full, self._tensor(xy))
+            fb = self.matcher.backward_error(here.desc, source, self.matcher.step(full.shape[-1]))
+        return FineMatch(xy, fb.cpu().numpy(), m.direct[which], here, [source], torch.zeros_like(ar))
 
     def move(self, idx: np.ndarray, found: np.ndarray, m: FineMatch, t: int, sample_px: float) -> None:
         """The chained references of points idx[found] (idx: m's points) move to this frame
@@ -96,6 +114,17 @@ class FineStage:
         """(n, C) fine descriptors at xy (n, 2) px of the low-passed frame `full`."""
         with self.timer("fine"):
             return self.matcher.reference(full, self._tensor(xy)).desc
+
+
+def merge(m: FineMatch, which: np.ndarray, part: FineMatch) -> FineMatch:
+    """m with its points `which` (k,) replaced by `part` (k points, `FineStage.at`'s):
+    positions, errors and references."""
+    xy, fb = m.xy.copy(), m.fb.copy()
+    xy[which], fb[which] = part.xy, part.fb
+    device = m.ref.desc.device
+    ref = m.ref.select(torch.arange(len(xy), device=device))
+    ref.update(torch.from_numpy(which).to(device), part.ref)
+    return m._replace(xy=xy, fb=fb, ref=ref)
 
 
 def polish(gray0: np.ndarray, gray1: np.ndarray, xy0: np.ndarray, coarse: np.ndarray, opt: RefineOptions,
