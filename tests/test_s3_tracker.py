@@ -534,3 +534,34 @@ def test_the_fine_check_at_another_position_measures_the_error_from_there():
     off = session.fine.at(m, cur.full, np.array([1]), away)
     assert off.fb[0] > 2 * session.geo.sample_px and np.array_equal(off.ref.xy.numpy(), away)
 
+
+def test_a_slipped_point_is_judged_where_its_neighbours_put_it(monkeypatch):
+    """A point whose match slips (here: forced 100 px off, onto open texture, and called sure
+    there) is put where its neighbours carry it, under an instrument (another texture), and
+    is judged there: hidden, not visible by the refused match's verdict (issue 25's defect)."""
+    step = 3.0
+    frames = shifting(8, width=640, height=512, step=step)
+    tool = texture(80, 80, seed=9)                               # another look: an instrument over point 0
+    for t in range(4, 8):
+        x0 = int(120 + step * t - 40)
+        frames[t, 80:160, x0:x0 + 80] = tool
+    xs, ys = np.meshgrid(np.linspace(120, 520, 4), np.linspace(120, 390, 3))
+    q = np.stack([np.zeros(xs.size), xs.ravel(), ys.ravel()], 1)
+    real, sessions = Matcher.match, []
+
+    def off(self, pair, gray0, frame, start, idx, chained=True, guess=None):
+        m = real(self, pair, gray0, frame, start, idx, chained, guess)
+        k = np.flatnonzero(idx == 0)
+        if chained and sessions[0].t >= 4 and len(k):
+            m.xy[k] += [0, 100]
+            m.ok[k], m.prob[k] = True, 0.99
+        return m
+
+    monkeypatch.setattr(Matcher, "match", off)
+    session = _trained().online(q)
+    sessions.append(session)
+    seen = [session.step(f) for f in frames]
+    tracks, visible = np.stack([s[0] for s in seen]), np.stack([s[1] for s in seen])
+    truth = q[0, 1:] + [step * 7, 0]
+    assert np.linalg.norm(tracks[-1, 0] - truth) < 3.0           # put where the tissue is
+    assert not visible[4:, 0].any() and visible[4:, 1:].all()    # and judged there: under the box

@@ -120,7 +120,8 @@ class S3Session(OnlineSession):
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Points idx at old (n, 2) on the frame -> (positions (n, 2), still on the frame (n,),
         consistent (n,), probabilities (n, 2)). With support, the fine search is centred where
-        the neighbours' moves carry a point, and a slipped match is put there instead (`support`); a point that moves on its own keeps its matches."""
+        the neighbours' moves carry a point, and a slipped point is put (and judged) there
+        instead (`support`); a point that moves on its own keeps its matches."""
         s, own = self.opt.neighbours, self.own.own[idx]
         guess = None
         if s.support:
@@ -142,6 +143,11 @@ class S3Session(OnlineSession):
                 sure = ok & (prob[:, 0] >= self.opt.check.classifier_threshold)
                 slip &= ~self.own.update(idx, new - pred, slip & sure, sure, limit)
             new[slip], keep = pred[slip], on & ~slip
+            if slip.any():                       # judged where it is put, not at the refused match
+                which = np.flatnonzero(slip)
+                fine = self.fine.at(m.fine, cur.full, which, pred[which]) if m.fine is not None else None
+                ok[which], prob[which] = self.matcher.verify(pair, self.prev.gray, cur, old[which], idx[which],
+                                                             pred[which], fine)
         self._move_references(idx, keep, m.fine)
         return new, on, ok, prob
 
