@@ -119,49 +119,24 @@ def _positive_seconds(text: str) -> float:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    import numpy as np
+    from s3tracker.commands.queries import QuerySpec
+    from s3tracker.commands.track import TrackRequest, run
 
-    from s3tracker.data.video import open_video
-    from s3tracker.errors import atomic_output, check_writable
-    from s3tracker.tracking import make_tracker
-    from s3tracker.tracking.live import prepare_queries, run_track, uses_stream_loop
-    from s3tracker.tracking.overlay import write_overlay
-    from s3tracker.tracking.recorded import npz_arrays, track_recording
+    points = QuerySpec(args.queries, args.grid, args.mask, args.fov, args.fov_margin)
+    return run(TrackRequest(args.video, points, args.tracker, _tracker_options(args), args.output, args.overlay,
+                            args.jsonl, args.stereo, args.disparity, args.device, args.realtime, args.pace,
+                            args.duration, args.frames, args.timeout, _source_options(args.source_option)))
 
-    if args.disparity and not args.stereo:
-        raise InputError("--disparity applies to --stereo only")
-    if args.stereo:
-        if uses_stream_loop(args):
-            raise InputError("--stereo takes a recorded STIR sequence or SurgT case, not a live source or "
-                             "--jsonl/--frames/--pace/--realtime/--duration")
-        if not args.output:
-            raise InputError("the following arguments are required: --output")
-        from s3tracker.tracking.stereo import run_stereo_track
 
-        return run_stereo_track(args, _tracker_options(args))
-    if uses_stream_loop(args):      # camera, stream URL, '-', or frame by frame (--jsonl, --frames, --pace, ...)
-        return run_track(args, _tracker_options(args))
-    for flag in ("timeout", "source_option"):
-        if getattr(args, flag):
-            raise InputError(f"--{flag.replace('_', '-')} applies to live sources (camera:N, /dev/videoN, "
-                             "a stream URL, '-') only")
-    if not args.output:
-        raise InputError("the following arguments are required: --output (or --jsonl PATH, - for standard "
-                         "output, for results frame by frame)")
-    video = open_video(args.video)
-    queries, fov = prepare_queries(args, video.width, video.height, len(video), lambda: next(iter(video)))
-    tracker = make_tracker(args.tracker, **_tracker_options(args))
-    for out in filter(None, (args.output, args.overlay)):
-        check_writable(out)        # fail now, before tracking, if an output cannot be written
-    result = track_recording(tracker, video, queries, fov, progress=sys.stderr.isatty(), name=args.video)
-    with atomic_output(args.output) as tmp, open(tmp, "wb") as f:
-        np.savez(f, **npz_arrays(result, queries))
-    print(f"tracks: {args.output}  ({len(queries)} points, {len(result.tracks)} frames, "
-          f"median {np.median(result.latency_ms):.1f} ms/frame)")
-    if args.overlay:
-        write_overlay(video, result.tracks, result.visible, args.overlay, fps=video.fps, query_t=queries[:, 0])
-        print(f"overlay: {args.overlay}")
-    return 0
+def _source_options(pairs: list[str] | None) -> dict[str, str]:
+    """--source-option KEY=VALUE, repeated -> {key: value} for the demuxer."""
+    opts = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise InputError(f"--source-option {pair!r}: expected KEY=VALUE, e.g. rtsp_transport=tcp")
+        opts[key] = value
+    return opts
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

@@ -1,4 +1,4 @@
-"""The project's one user-facing error type and atomic output writing."""
+"""The project's one user-facing error type and atomic output writing (any file, an npz)."""
 
 from __future__ import annotations
 
@@ -76,3 +76,11 @@ def atomic_output(path: str | os.PathLike, suffix: str | None = None) -> Iterato
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def write_npz(path: str | os.PathLike, **arrays) -> None:
+    """Write `arrays` (name -> array) into the npz `path` atomically (`atomic_output`)."""
+    import numpy as np
+
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)

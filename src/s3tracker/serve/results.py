@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from s3tracker.data.stir import write_positions_json
+from s3tracker.errors import write_npz
 
 FILES = {"npz": "tracks.npz", "csv": "tracks.csv", "json": "positions.json", "queries": "queries.json"}
 """Download name of each format."""
@@ -64,8 +65,7 @@ class Result:
         tmp = self.folder.with_name(self.folder.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
-        with open(tmp / FILES["npz"], "wb") as f:
-            np.savez(f, **self.arrays)
+        write_npz(tmp / FILES["npz"], **self.arrays)
         (tmp / FILES["csv"]).write_text(self.csv(), encoding="utf-8")
         write_positions_json(tmp / FILES["json"], {self.source: self.arrays["tracks"][-1]})
         queries = self.arrays["queries"].astype(np.float64)

@@ -8,7 +8,6 @@ new one replaces it. Every change bumps `version`, which the page's WebSocket wa
 
 from __future__ import annotations
 
-import argparse
 import json
 import secrets
 import shutil
@@ -265,7 +264,7 @@ class Session:
         """Start tracking the clicked points [[t, x, y], ...] and an N x N grid (0: none) on
         the opened recording, checked as the CLI checks them (InputError)."""
         from s3tracker.data.queries import read_queries
-        from s3tracker.tracking.live import prepare_queries
+        from s3tracker.commands.queries import QuerySpec, prepare_queries
 
         if self.video is None:
             raise InputError("open a video first")
@@ -282,9 +281,8 @@ class Session:
                 raise InputError(str(exc).replace(f"{qpath}: ", "clicked points: ")) from None
         grid_q, field = np.zeros((0, 3)), None
         if grid:                        # the CLI's --grid N [--fov auto]
-            args = argparse.Namespace(queries=None, grid=grid, mask=None, fov="auto" if fov else None,
-                                      fov_margin=None)
-            grid_q, field = prepare_queries(args, video.width, video.height, len(video.frames),
+            spec = QuerySpec(grid=grid, fov="auto" if fov else None)
+            grid_q, field = prepare_queries(spec, video.width, video.height, len(video.frames),
                                             lambda: _first_frame(video))
         elif fov:
             from s3tracker.data.fov import auto_fov

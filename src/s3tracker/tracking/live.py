@@ -17,26 +17,16 @@ Queries on a live source mean frames counted from the first frame received. When
 are skipped (realtime mode), a query joins at the first tracked frame with t >= its t_k.
 Points outside the field of view (`fov`), if one is given, count as hidden.
 
-`run_track` is the `s3tracker track` command for live sources (and for recordings with
-`--jsonl`, `--frames`, `--duration` or `--pace`): JSONL as it goes, the npz and overlay on any stop, a
-summary line, and the exit status: 0 when the source ended or a limit was reached; 2, after
-a warning and with every output written, when the stream stalled (no frame for --timeout
-seconds), broke, changed its frame size or the tracker failed; 130 after Ctrl-C and 143
-after SIGTERM, outputs written.
+`commands.live` is the `s3tracker track` command on this loop.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
-import math
 import os
-import signal
 import sys
-import threading
 import time
-import warnings
 from dataclasses import dataclass, field
 from fractions import Fraction
 from pathlib import Path
@@ -44,19 +34,19 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from s3tracker.data.live import LiveSource, is_live, open_source
-from s3tracker.errors import InputError, atomic_output, check_writable
+from s3tracker.data.live import LiveSource
+from s3tracker.errors import InputError, atomic_output, write_npz
 
 FAULTS = ("stalled", "broken", "size", "error", "output")
 """End reasons that make `s3tracker track` exit with status 2 (after writing its outputs)."""
 
-_END_TEXT = {
+END_TEXT = {
     "end": "the source ended", "frames": "--frames limit reached", "duration": "--duration reached",
     "stalled": "the source stalled", "broken": "the stream broke", "size": "the frame size changed",
     "error": "the tracker failed", "output": "the JSONL output could not be written",
     "interrupted": "interrupted (Ctrl-C)", "terminated": "stopped by SIGTERM", "closed": "stopped",
 }
-_EXIT = {"interrupted": 130, "terminated": 143}
+EXIT = {"interrupted": 130, "terminated": 143}
 _NEVER = -1          # a query_t no step index equals: the query has not joined yet
 
 
@@ -83,7 +73,7 @@ class LiveTrack:
     latency_ms (T,) frame out of the decoder ->
     result ready; step_ms (T,) the tracker's own time; skipped (T,) int frames skipped
     just before each; corrupt (T,) bool; received: frames the source delivered; end: why
-    it stopped (see `_END_TEXT`), message: a one-line explanation of a fault."""
+    it stopped (see `END_TEXT`), message: a one-line explanation of a fault."""
 
     queries: np.ndarray
     t: np.ndarray
@@ -131,12 +121,11 @@ class LiveTrack:
     def save_npz(self, path: str | os.PathLike) -> None:
         """Write the npz atomically: the contract's tracks, visible, queries, latency_ms plus
         visible_prob, t, pts_s, step_ms, skipped, corrupt, frames_received and end."""
-        with atomic_output(path) as tmp, open(tmp, "wb") as f:
-            np.savez(f, tracks=self.tracks, visible=self.visible, visible_prob=self.visible_prob,
-                     queries=self.queries.astype(np.float32),
-                     latency_ms=self.latency_ms, t=self.t, pts_s=self.pts_s, step_ms=self.step_ms,
-                     skipped=self.skipped, corrupt=self.corrupt, frames_received=np.int64(self.received),
-                     end=np.str_(self.end))
+        write_npz(path, tracks=self.tracks, visible=self.visible, visible_prob=self.visible_prob,
+                  queries=self.queries.astype(np.float32),
+                  latency_ms=self.latency_ms, t=self.t, pts_s=self.pts_s, step_ms=self.step_ms,
+                  skipped=self.skipped, corrupt=self.corrupt, frames_received=np.int64(self.received),
+                  end=np.str_(self.end))
 
 
 def track_live(source: LiveSource, tracker, queries: np.ndarray, *, fov=None, max_frames: int | None = None,
@@ -353,198 +342,3 @@ class LiveOverlay:
         err = RuntimeError("aborted")
         with contextlib.suppress(RuntimeError):
             self._ctx.__exit__(RuntimeError, err, None)
-
-
-# --------------------------------------------------------------------------- queries and field of view
-
-
-def prepare_queries(args: argparse.Namespace, width: int, height: int, num_frames: int | None,
-                    first_frame: Callable[[], np.ndarray]):
-    """(queries (N, 3), fov or None) from --queries/--grid and --mask/--fov; `first_frame()`
-    is called only when --fov auto needs it."""
-    from s3tracker.data.fov import auto_fov, grid_in_mask, mask_fov
-    from s3tracker.data.queries import MAX_QUERIES, grid_queries, read_queries
-
-    fov = None
-    if getattr(args, "mask", None):
-        fov = mask_fov(args.mask, width, height)
-    elif getattr(args, "fov", None) == "auto":
-        fov = auto_fov(first_frame(), margin=getattr(args, "fov_margin", None))
-    if args.queries:
-        return read_queries(args.queries, width, height, num_frames), fov
-    largest = math.isqrt(MAX_QUERIES)
-    if not 1 <= args.grid <= largest:
-        raise InputError(f"--grid {args.grid}: the grid side must be in [1, {largest}] "
-                         f"(at most {MAX_QUERIES} points)")
-    if fov is None:
-        return grid_queries(args.grid, width, height), None
-    return grid_in_mask(args.grid, fov.placement), fov
-
-
-# --------------------------------------------------------------------------- the command
-
-
-def uses_stream_loop(args: argparse.Namespace) -> bool:
-    """True when `s3tracker track` must take the frame-by-frame path of this module: a live
-    source, or a recording with --jsonl, --frames, --duration, --pace or --realtime."""
-    return is_live(args.video) or any(getattr(args, k, None) not in (None, False)
-                                      for k in ("jsonl", "frames", "duration", "pace", "realtime"))
-
-
-def _source_options(pairs: list[str] | None) -> dict[str, str]:
-    opts = {}
-    for pair in pairs or []:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise InputError(f"--source-option {pair!r}: expected KEY=VALUE, e.g. rtsp_transport=tcp")
-        opts[key] = value
-    return opts
-
-
-class _Signals:
-    """SIGINT/SIGTERM set a flag (the run stops after the current frame and writes its
-    outputs); a second Ctrl-C raises KeyboardInterrupt at once."""
-
-    def __init__(self):
-        self.received: int | None = None
-        self._old: dict[int, object] = {}
-
-    def __call__(self) -> bool:
-        return self.received is not None
-
-    def _handle(self, signum, _frame) -> None:
-        if self.received == signal.SIGINT and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.received = signum
-
-    def __enter__(self) -> "_Signals":
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
-def _summary(run: LiveTrack, args: argparse.Namespace) -> str:
-    s = run.stats()
-    lat = s["latency_ms"]
-    parts = [f"{len(run.queries)} points", f"{s['frames_tracked']} of the {s['frames_received']} frames received "
-                                           "tracked"]
-    if args.realtime or s["frames_skipped"]:
-        parts.append(f"{s['frames_skipped']} skipped ({100 * s['drop_rate']:.1f} %)")
-    if s["step_ms"]["median"] is not None:
-        parts.append(f"tracking {s['step_ms']['median']:.1f} ms a frame (median; P95 {s['step_ms']['p95']:.1f})")
-    if lat["median"] is not None:
-        parts.append(f"end-to-end latency, decoder to result, with any wait in the queue {lat['median']:.1f} ms "
-                     f"(median; P95 {lat['p95']:.1f})")
-    if s["result_rate_hz"]:
-        parts.append(f"{s['result_rate_hz']:.1f} results/s")
-    target = args.output or args.jsonl
-    return f"tracks: {target if target != '-' else 'standard output'}  ({', '.join(parts)}; {_END_TEXT[run.end]})"
-
-
-def run_track(args: argparse.Namespace, tracker_options: dict) -> int:
-    """`s3tracker track` through a `LiveSource` (see the module notes for the exit status)."""
-    from s3tracker.tracking import make_tracker
-
-    live = is_live(args.video)
-    if not args.output and not args.jsonl:
-        raise InputError("the following arguments are required: --output (or --jsonl PATH, - for standard "
-                         "output, for results frame by frame)")
-    if not live:
-        if args.realtime and not args.pace:
-            raise InputError("--realtime on a recording would skip almost every frame: add --pace to replay "
-                             "it at its own frame rate")
-        if args.timeout is not None:
-            raise InputError("--timeout applies to live sources (camera, stream, '-') only")
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise InputError(f"--duration must be a positive number of seconds, got {args.duration}")
-    timeout = 10.0 if args.timeout is None else args.timeout
-    if not (math.isfinite(timeout) and timeout > 0):
-        raise InputError(f"--timeout must be a positive number of seconds, got {args.timeout}")
-    for out in filter(None, (args.output, args.overlay, None if args.jsonl == "-" else args.jsonl)):
-        check_writable(out)
-    options = _source_options(args.source_option)
-    tracker = make_tracker(args.tracker, **tracker_options)
-
-    num_frames = None
-    if not live:
-        from s3tracker.data.video import open_video
-
-        num_frames = len(open_video(args.video))
-    if args.video == "-" and os.isatty(0):
-        raise InputError("standard input is a terminal: pipe a stream into it (e.g. ffmpeg ... -f mpegts - | "
-                         "s3tracker track - ...)")
-    # before the first frame a stop loses nothing: Ctrl-C and SIGTERM keep their usual effect until then
-    source = open_source(args.video, realtime=args.realtime, pace=args.pace, timeout=timeout, options=options)
-    with _Signals() as signals:
-        with contextlib.ExitStack() as stack:
-            stack.callback(source.close)
-            queries, fov = prepare_queries(args, source.width, source.height, num_frames,
-                                           lambda: source.peek().frame)
-            jsonl = JsonlWriter(args.jsonl) if args.jsonl else None
-            if jsonl is not None:
-                stack.callback(jsonl.close)
-            overlay = LiveOverlay(args.overlay) if args.overlay else None
-            user_t = np.round(queries[:, 0]).astype(np.int64)
-            progress = None
-            if sys.stderr.isatty():
-                from tqdm import tqdm
-
-                progress = tqdm(total=num_frames, desc=f"track[{args.tracker}]", unit="frame", leave=False)
-                stack.callback(progress.close)
-
-            def on_result(r: FrameResult) -> None:
-                if jsonl is not None:
-                    jsonl.write(r)
-                if overlay is not None:
-                    overlay.write(r, user_t <= r.t)
-                if progress is not None:
-                    progress.update(1)
-
-            try:
-                run = track_live(source, tracker, queries, fov=fov, max_frames=args.frames, duration=args.duration,
-                                 should_stop=signals, on_result=on_result)
-            except BaseException:
-                if overlay is not None:
-                    overlay.abort()
-                raise
-            if signals.received is not None and run.end in ("closed", "end", "stalled"):
-                run.end, run.message = ("interrupted" if signals.received == signal.SIGINT else "terminated"), None
-            source.close()
-            try:
-                if args.output:
-                    run.save_npz(args.output)
-            finally:
-                if overlay is not None:
-                    overlay.commit()
-    _report(run, args, source, overlay)
-    return _EXIT.get(run.end, 2 if run.end in FAULTS else 0)
-
-
-def _report(run: LiveTrack, args: argparse.Namespace, source: LiveSource, overlay: LiveOverlay | None) -> None:
-    if run.message:
-        warnings.warn(f"{run.message}; {len(run)} frames tracked before it were kept and written")
-    extra = run.extra
-    damaged = int(run.corrupt.sum())
-    if extra["corrupt_packets"] or extra["decode_errors"] or damaged or extra["missing"]:
-        warnings.warn(f"{source.name}: damaged or missing data in the stream ({extra['corrupt_packets']} corrupt "
-                      f"packets, {extra['decode_errors']} undecodable, {damaged} tracked frames flagged corrupt, "
-                      f"{extra['missing']} frames missing from the timestamps); the npz 'corrupt' and the JSONL "
-                      "mark flagged frames, pts_s shows the gaps")
-    if not args.realtime and extra["backpressure_s"] > 0.5 and source.live:
-        warnings.warn(f"the tracker fell behind {source.name} (the reader waited {extra['backpressure_s']:.1f} s "
-                      "on a full buffer; a camera or UDP stream loses frames upstream then): use --realtime "
-                      "for bounded latency")
-    late = np.flatnonzero(np.round(run.queries[:, 0]) > (run.t[-1] if len(run) else -1))
-    if len(late):
-        warnings.warn(f"{len(late)} queries never started (the first has t = {run.queries[late[0], 0]:g}, "
-                      f"the last frame tracked is {run.t[-1] if len(run) else 'none'})")
-    out = sys.stderr if args.jsonl == "-" else sys.stdout
-    print(_summary(run, args), file=out)
-    if overlay is not None and overlay.frames_written:
-        print(f"overlay: {args.overlay}", file=out)
-    out.flush()
