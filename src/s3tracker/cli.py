@@ -72,17 +72,21 @@ OPTION_HELP = ("a tracker setting, repeatable, value in JSON: for the s3 tracker
                "(e.g. appearance_lag=0, refind_frames=5; docs/usage.md), for lk its keywords (e.g. win_size=31)")
 
 
+def _checkpoint_arguments(p: argparse.ArgumentParser, what: str) -> None:
+    """--checkpoint, --fine-checkpoint and --visibility-checkpoint, `what` they are for."""
+    p.add_argument("--checkpoint", help=f"coarse model checkpoint (.safetensors) {what} (default: the packaged one)")
+    p.add_argument("--fine-checkpoint", help=f"fine-stage checkpoint (train --stage fine) {what} (default: the "
+                                             "packaged one)")
+    p.add_argument("--visibility-checkpoint", help=f"visibility classifier checkpoint {what} (default: the "
+                                                   "packaged one)")
+
+
 def _tracker_arguments(p: argparse.ArgumentParser) -> None:
     """--tracker and what the trackers take, for `track` and `evaluate`."""
     from s3tracker.tracking import tracker_names
 
     p.add_argument("--tracker", default="s3", metavar="NAME", help=f"one of {', '.join(tracker_names())}")
-    p.add_argument("--checkpoint", help="coarse model checkpoint (.safetensors) for the s3 trackers "
-                                        "(default: the packaged one)")
-    p.add_argument("--fine-checkpoint", help="fine-stage checkpoint (train --stage fine) for the s3 trackers "
-                                             "(default: the packaged one)")
-    p.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint for the s3 trackers "
-                                                   "(default: the packaged one)")
+    _checkpoint_arguments(p, "for the s3 trackers")
     p.add_argument("--device", choices=["cpu", "cuda"],
                    help="device for the s3 trackers and --stereo's learned disparity (default: cpu)")
     p.add_argument("--backend", choices=["torch", "onnxruntime"],
@@ -349,12 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--onnx", required=True, metavar="DIR",
                    help="folder to write (an earlier export there is replaced): encoder, pair, fine and "
                         "visibility .onnx graphs, a .json config each, manifest.json with their sha256")
-    x.add_argument("--checkpoint", help="coarse model checkpoint (.safetensors) the encoder and pair graphs "
-                                        "come from (default: the packaged one)")
-    x.add_argument("--fine-checkpoint", help="fine-stage checkpoint the fine graph comes from (default: the "
-                                             "packaged one)")
-    x.add_argument("--visibility-checkpoint", help="visibility classifier checkpoint the visibility graph comes "
-                                                   "from (default: the packaged one)")
+    _checkpoint_arguments(x, "to export")
     x.set_defaults(func=cmd_export)
 
     s = sub.add_parser("serve", help="a local web page: click points on a video or a live stream and watch "
