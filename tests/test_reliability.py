@@ -461,6 +461,7 @@ def test_surgt_overflowing_numbers_are_input_errors(tmp_path):
     """The cases the fuzzing found (OverflowError escaped the readers before the fix)."""
     cases = [(read_calibration, _cv_matrix(".inf", 1, "d", "[1]")),
              (read_calibration, _cv_matrix(1, 1, "d", "[" + "9" * 400 + "]")),
+             (read_calibration, "rows: " + "9" * 400 + "\n"),
              (read_keypoint_gt, "{.inf: [true, false, null]}\n"),
              (read_keypoint_gt, "- [true, false, [[" + "9" * 400 + ", 1, 1, 1], null]]\n")]
     for i, (reader, text) in enumerate(cases):

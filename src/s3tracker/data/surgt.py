@@ -111,7 +111,10 @@ def read_calibration(path: str | os.PathLike) -> dict[str, np.ndarray]:
         if isinstance(value, np.ndarray):
             out[str(key)] = value
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
-            out[str(key)] = np.asarray(float(value))
+            try:
+                out[str(key)] = np.asarray(float(value))
+            except OverflowError:   # an integer too large for a float
+                raise InputError(f"{path}: {key} is too large a number: {str(value)[:20]}...") from None
         else:
             out[str(key)] = value
     return out
