@@ -55,3 +55,14 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"the real sample clips are not here ({SHARED_DATA} is absent)")
     return SHARED_DATA
+
+
+@pytest.fixture(autouse=True)
+def _torch_threads():
+    """Each test starts with the thread count torch had when the session began: benchmarks run
+    in-process set their own (`--threads`), and the tracks depend on it in the last bits."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)

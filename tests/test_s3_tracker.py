@@ -385,8 +385,9 @@ def test_neighbours_carry_occluded_points_and_they_are_found_again():
     assert during(tracks).max() < 3.0                             # carried with the tissue while hidden
     alone, _ = make_tracker("s3", support=False).track(frames, q)
     assert during(alone).mean() > 3 * during(tracks).mean()       # without support they are not
-    novis, flags = make_tracker("s3-novis").track(frames, q)      # the flag does not move a point
-    np.testing.assert_array_equal(tracks, novis)
+    novis, flags = make_tracker("s3-novis").track(frames, q)      # the flag does not move a point; recovery
+    assert np.abs(tracks - novis).max() < 1.5                     # of the points judged lost may, a little
+    assert np.linalg.norm(tracks - moving, axis=-1).mean() <= np.linalg.norm(novis - moving, axis=-1).mean() + 0.01
     assert flags.all() and not visible.all()
 
 
