@@ -7,7 +7,7 @@ Runtime's CPU execution provider.
 - `OnnxFineNet(DIR, fine_checkpoint)`: `net(patches)`, `.scale`, `.config` (for
   `FineMatcher(net)`, hence `S3Tracker(fine_net=...)` and the stereo disparity).
 - `OnnxVisibilityNet(DIR, visibility_checkpoint)`: `net(ref, cur)`, `.probability(ref, cur)`,
-  `.patch_size`, `.config` (for `S3Tracker.classifier`: `_classify`).
+  `.patch_size`, `.config` (for `S3Tracker.classifier`: `Looks.classify`).
 
 Each runner checks the export before it loads a graph (`onnx_manifest`): the manifest, each
 file's sha256, and that the graph came from the given checkpoint (default: the packaged

@@ -1,6 +1,6 @@
 """One motion that most matches agree on: a homography fitted by RANSAC.
 
-The s3 tracker's re-detection (`S3Session._redetect`) matches a query frame's points to
+The s3 tracker's re-detection (`tracking/s3/recover/redetect.py`) matches a query frame's points to
 the current frame directly, over the whole frame; each match alone may land on a
 look-alike, but where most of them agree on one homography (a camera moving over tissue
 that deforms less than the tolerance), that homography says where the others are.
