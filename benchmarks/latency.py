@@ -18,9 +18,11 @@ its step (page cache, not the child's memory).
 Each step is timed with time.perf_counter around `session.step(frame)` (on CUDA with
 torch.cuda.synchronize() before both clock readings); the first `--warmup` frames are left
 out of the statistics. Printed: one Markdown table (tracker, device, resolution, points,
-ms/frame median and P95, FPS = 1000 / median, peak RSS, time relative to lk at the same
-point count, mean error against the clip's exact ground truth for the query points), and
-the machine, torch version and thread counts.
+ms/frame median, P95 and P99, the STIR challenge's score (P99 + P95 + mean) / 3, FPS =
+1000 / median, peak RSS, the median and that score relative to lk's median at the same
+point count in the same run (the figures to compare across hours of a shared machine),
+mean error against the clip's exact ground truth for the query points), and the machine,
+torch version and thread counts.
 
 `--profile`: a second, separate pass of each s3 row with the tracker's section timer on
 (`session.timer`), fed from an H.264 .mp4 of the clip written with `VideoWriter` and read
@@ -347,8 +349,9 @@ def fmt(v, spec="{:.1f}", empty="–") -> str:
 
 def latency_table(rows: list[dict]) -> str:
     gpu = any(r.get("gpu_peak_mb") is not None for r in rows)
-    head = ["tracker", "device", "resolution", "points", "ms/frame median", "ms/frame P95", "FPS",
-            "peak RSS (MB)"] + (["GPU peak (MB)"] if gpu else []) + ["× lk", "mean err (px)"]
+    head = ["tracker", "device", "resolution", "points", "ms/frame median", "ms/frame P95", "P99",
+            "(P99+P95+mean)/3", "FPS", "peak RSS (MB)"] + (["GPU peak (MB)"] if gpu else []) + \
+        ["× lk", "STIR score × lk median", "mean err (px)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         label = r["tracker"] + (f" ({r['precision']})" if r["precision"] != "fp32" else "")
@@ -357,10 +360,12 @@ def latency_table(rows: list[dict]) -> str:
             cells += [""] * (len(head) - len(cells))
         else:
             cells = [label, r["device"], r["resolution"], str(r["points"]), fmt(r["median_ms"], "{:.2f}"),
-                     fmt(r["p95_ms"], "{:.2f}"), fmt(r["fps"]), fmt(r["peak_rss_mb"], "{:.0f}")]
+                     fmt(r["p95_ms"], "{:.2f}"), fmt(r["p99_ms"], "{:.2f}"), fmt(r["stir_ms"], "{:.2f}"),
+                     fmt(r["fps"]), fmt(r["peak_rss_mb"], "{:.0f}")]
             if gpu:
                 cells.append(fmt(r.get("gpu_peak_mb"), "{:.0f}"))
-            cells += [fmt(r["ratio_to_lk"], "{:.2f}"), fmt(r["mean_err_px"], "{:.2f}")]
+            cells += [fmt(r["ratio_to_lk"], "{:.2f}"), fmt(r["stir_ratio_to_lk"], "{:.2f}"),
+                      fmt(r["mean_err_px"], "{:.2f}")]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -545,7 +550,8 @@ def make_row(name: str, kind: str, n: int, res: dict, args, precision: str, devi
     if row["error"]:
         return row
     s = latency_summary(np.asarray(res["latency_ms"]), args.warmup)
-    row.update(median_ms=s["median"], p95_ms=s["p95"], mean_ms=s["mean"], fps=s["fps"], timed_frames=s["n_frames"],
+    row.update(median_ms=s["median"], p95_ms=s["p95"], p99_ms=s["p99"], mean_ms=s["mean"], stir_ms=s["stir_score"],
+               fps=s["fps"], timed_frames=s["n_frames"],
                warmup=s["warmup"], peak_rss_mb=res["peak_rss_mb"], ru_maxrss_mb=res.get("ru_maxrss_mb"), gpu_peak_mb=res.get("gpu_peak_mb"),
                torch_threads=res.get("torch_threads"), cv2_threads=res.get("cv2_threads"),
                mean_err_px=mean_error(res["tracks_file"], gt) if kind == "points" and "tracks_file" in res else None,
@@ -556,11 +562,15 @@ def make_row(name: str, kind: str, n: int, res: dict, args, precision: str, devi
 
 
 def add_ratios(rows: list[dict]) -> None:
-    """ratio_to_lk: median time over lk's median at the same point count (None without lk)."""
+    """ratio_to_lk and stir_ratio_to_lk: the median and the STIR score ((P99 + P95 + mean) / 3)
+    over lk's median at the same point count, in the same run (None without lk): the figures
+    to compare across hours of a shared machine."""
     lk = {r["points"]: r["median_ms"] for r in rows if r["tracker"] == "lk" and not r.get("error")}
     for r in rows:
         ref = lk.get(r["points"])
-        r["ratio_to_lk"] = r["median_ms"] / ref if (not r.get("error") and ref) else None
+        ok = not r.get("error") and ref
+        r["ratio_to_lk"] = r["median_ms"] / ref if ok else None
+        r["stir_ratio_to_lk"] = r["stir_ms"] / ref if ok else None
 
 
 def memory_report(res: dict, args, out: dict) -> str:

@@ -28,7 +28,8 @@ def test_latency_json_rows(tmp_path: Path):
     assert [(r["tracker"], r["points"]) for r in rows] == [("lk", 32), ("lk", 900), ("dis", 32)]
     for r in rows:
         assert not r["error"]
-        for key in ("median_ms", "p95_ms", "fps", "peak_rss_mb", "ratio_to_lk", "resolution", "device"):
+        for key in ("median_ms", "p95_ms", "p99_ms", "stir_ms", "fps", "peak_rss_mb", "ratio_to_lk", "stir_ratio_to_lk",
+                    "resolution", "device"):
             assert key in r, key
         assert r["resolution"] == "160x128" and r["device"] == "cpu" and r["precision"] == "fp32"
         assert r["median_ms"] > 0 and r["p95_ms"] >= r["median_ms"]
@@ -38,6 +39,7 @@ def test_latency_json_rows(tmp_path: Path):
     lk32, lk900, dis = rows
     assert lk32["ratio_to_lk"] == 1.0 and lk900["ratio_to_lk"] == 1.0
     assert math.isclose(dis["ratio_to_lk"], dis["median_ms"] / lk32["median_ms"])
+    assert math.isclose(dis["stir_ratio_to_lk"], (dis["p99_ms"] + dis["p95_ms"] + dis["mean_ms"]) / 3 / lk32["median_ms"])
     # ground truth exists for the clip's query points, not for the grid
     assert lk32["mean_err_px"] is not None and lk32["mean_err_px"] >= 0 and lk900["mean_err_px"] is None
 

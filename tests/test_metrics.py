@@ -295,6 +295,8 @@ def test_latency_summary_skips_warmup():
     assert s["mean"] == pytest.approx(25.0)
     assert s["p95"] == pytest.approx(np.percentile([10, 20, 30, 40], 95))  # 38.5
     assert s["p95"] == pytest.approx(38.5)
+    assert s["p99"] == pytest.approx(39.7)
+    assert s["stir_score"] == pytest.approx((39.7 + 38.5 + 25.0) / 3)      # the STIR challenge's bar: 200 ms
     assert s["fps"] == pytest.approx(40.0)
     json.dumps(s)
 

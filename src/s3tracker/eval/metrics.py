@@ -353,9 +353,10 @@ def sample_queries(
 def latency_summary(latency_ms: np.ndarray, warmup: int = 5) -> dict:
     """Summarise per-frame latency (T,) ms after skipping the first ``warmup`` frames.
 
-    If T < warmup + 1 every frame is used. Returns {"median", "p95", "mean"} in ms,
-    "fps" = 1000 / median, "n_frames" used and "warmup" frames actually skipped. Empty
-    input gives NaN statistics and n_frames 0.
+    If T < warmup + 1 every frame is used. Returns {"median", "p95", "p99", "mean"} in ms,
+    "stir_score" = (P99 + P95 + mean) / 3 ms (the STIR challenge admits a method below 200 ms
+    on its GPU), "fps" = 1000 / median, "n_frames" used and "warmup" frames actually
+    skipped. Empty input gives NaN statistics and n_frames 0.
     """
     lat = np.asarray(latency_ms, dtype=np.float64).reshape(-1)
     if warmup < 0:
@@ -364,12 +365,16 @@ def latency_summary(latency_ms: np.ndarray, warmup: int = 5) -> dict:
     used = lat[skip:]
     if used.size == 0:
         nan = float("nan")
-        return {"median": nan, "p95": nan, "mean": nan, "fps": nan, "n_frames": 0, "warmup": 0}
+        return {"median": nan, "p95": nan, "p99": nan, "mean": nan, "stir_score": nan, "fps": nan, "n_frames": 0,
+                "warmup": 0}
     median = float(np.median(used))
+    p95, p99, mean = (float(np.percentile(used, 95)), float(np.percentile(used, 99)), float(np.mean(used)))
     return {
         "median": median,
-        "p95": float(np.percentile(used, 95)),
-        "mean": float(np.mean(used)),
+        "p95": p95,
+        "p99": p99,
+        "mean": mean,
+        "stir_score": (p99 + p95 + mean) / 3,
         "fps": 1000.0 / median if median > 0 else float("inf"),
         "n_frames": int(used.size),
         "warmup": skip,
