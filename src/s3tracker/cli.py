@@ -106,7 +106,7 @@ def _tracker_options(args: argparse.Namespace) -> dict:
     opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "device", "backend", "onnx")
             if (v := getattr(args, k, None))}
     if getattr(args, "stereo", False) and not args.tracker.startswith("s3"):
-        opts.pop("device", None)                 # the learned disparity's, `run_stereo_track` passes it on
+        opts.pop("device", None)                 # the learned disparity's, `commands.stereo` passes it on
     if opts and not args.tracker.startswith("s3"):
         raise InputError(f"--{'/--'.join(opts).replace('_', '-')} applies to the s3 trackers only")
     return {**opts, **parse_options(getattr(args, "option", None) or [])}
@@ -201,10 +201,9 @@ def cmd_train_visibility(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     from s3tracker.serve import serve
-    from s3tracker.tracking import tracker_names
+    from s3tracker.tracking import check_tracker
 
-    if args.tracker not in tracker_names():
-        raise InputError(f"unknown tracker '{args.tracker}' (choose from: {', '.join(tracker_names())})")
+    check_tracker(args.tracker)
     serve(args.host, args.port, args.root, args.tracker, {"device": args.device} if args.device else {},
           args.timeout)
     return 0

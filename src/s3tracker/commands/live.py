@@ -20,7 +20,7 @@ import numpy as np
 
 from s3tracker.commands.outputs import announce, check_outputs
 from s3tracker.commands.queries import prepare_queries
-from s3tracker.commands.track import TrackRequest
+from s3tracker.commands.track import NO_OUTPUT, TrackRequest
 from s3tracker.data.live import LiveSource, is_live, open_source
 from s3tracker.errors import InputError
 from s3tracker.tracking.live import END_TEXT, EXIT, FAULTS, FrameResult, JsonlWriter, LiveOverlay, LiveTrack, track_live
@@ -74,8 +74,7 @@ def _timeout(req: TrackRequest) -> float:
     """The request's live settings checked -> the stall timeout, s."""
     live = is_live(req.source)
     if not req.output and not req.jsonl:
-        raise InputError("the following arguments are required: --output (or --jsonl PATH, - for standard "
-                         "output, for results frame by frame)")
+        raise InputError(NO_OUTPUT)
     if not live:
         if req.realtime and not req.pace:
             raise InputError("--realtime on a recording would skip almost every frame: add --pace to replay "

@@ -12,6 +12,10 @@ from s3tracker.commands.outputs import announce, check_outputs
 from s3tracker.commands.queries import QuerySpec, prepare_queries
 from s3tracker.errors import InputError, write_npz
 
+NO_OUTPUT = ("the following arguments are required: --output (or --jsonl PATH, - for standard output, for "
+             "results frame by frame)")
+"""The refusal of a request that writes no tracks (a recording's, or a stream's without --jsonl)."""
+
 STREAM_ONLY = ("jsonl", "frames", "duration", "pace", "realtime")
 """Request fields that take the frame-by-frame path (`commands.live`) on a recording too."""
 
@@ -70,8 +74,7 @@ def run(req: TrackRequest) -> int:
         flag = "--timeout" if req.timeout is not None else "--source-option"
         raise InputError(f"{flag} applies to live sources (camera:N, /dev/videoN, a stream URL, '-') only")
     if not req.output:
-        raise InputError("the following arguments are required: --output (or --jsonl PATH, - for standard "
-                         "output, for results frame by frame)")
+        raise InputError(NO_OUTPUT)
     return _track_recording(req)
 
 

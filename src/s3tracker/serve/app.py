@@ -102,7 +102,7 @@ def create_app(root: Path | None = None, tracker: str = "s3", tracker_options: d
     tracker: the page's default; tracker_options: for the s3 trackers (e.g. {"device": "cuda"});
     timeout: seconds a live source may go without a frame."""
     from s3tracker.data.video import VIDEO_SUFFIXES
-    from s3tracker.tracking import tracker_names
+    from s3tracker.tracking import check_tracker, tracker_names
 
     registry = Registry()
     root = Path(root).resolve() if root is not None else None
@@ -112,8 +112,7 @@ def create_app(root: Path | None = None, tracker: str = "s3", tracker_options: d
         return registry.get(request.path_params["sid"])
 
     def options_for(name: str) -> dict:
-        if name not in tracker_names():
-            raise InputError(f"unknown tracker '{name}' (choose from: {', '.join(tracker_names())})")
+        check_tracker(name)
         return options if name.startswith("s3") else {}
 
     async def body(request: Request) -> dict:

@@ -76,12 +76,17 @@ def parse_options(items: Sequence[str]) -> dict:
     return out
 
 
+def check_tracker(name: str) -> None:
+    """`InputError` unless `name` is a registered tracker."""
+    if name not in TRACKERS:
+        raise InputError(f"unknown tracker '{name}' (choose from: {', '.join(TRACKERS)})")
+
+
 def make_tracker(name: str, **options) -> Tracker:
     """Build the tracker registered as `name` with keyword `options`.
 
     Raises `InputError` for an unknown name or an option the tracker does not take."""
-    if name not in TRACKERS:
-        raise InputError(f"unknown tracker '{name}' (choose from: {', '.join(TRACKERS)})")
+    check_tracker(name)
     factory = TRACKERS[name]
     target = factory.resolve() if isinstance(factory, LazyFactory) else factory
     try:
@@ -95,5 +100,5 @@ def make_tracker(name: str, **options) -> Tracker:
     return tracker
 
 
-__all__ = ["TRACKERS", "LazyFactory", "make_tracker", "parse_options", "tracker_names", "Tracker", "OnlineSession",
+__all__ = ["TRACKERS", "LazyFactory", "check_tracker", "make_tracker", "parse_options", "tracker_names", "Tracker", "OnlineSession",
            "TrackResult", "inside", "ZeroTracker", "LKTracker", "DISTracker"]

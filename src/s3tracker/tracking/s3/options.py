@@ -79,7 +79,7 @@ class S3Options:
                 raise InputError(f"{name} must be a {cls.__name__}, got {type(group).__name__}")
             mine = {k: v for k, v in flat.items() if FLAT[k] == name}
             object.__setattr__(self, name, cls(**{**group.__dict__, **mine}))
-        idle = idle_options({k: v for k, v in self.flat().items() if v != DEFAULTS[k]})
+        idle = idle_options(self.flat())
         if idle:
             raise InputError("these s3 options would do nothing: " + ", ".join(f"{k} ({v})" for k, v in idle.items()))
 

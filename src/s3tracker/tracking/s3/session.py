@@ -59,9 +59,9 @@ class S3Session(OnlineSession):
 
     def _join(self, frame: np.ndarray, joining: np.ndarray) -> None:
         idx = np.flatnonzero(joining)
-        self.anchors.anchor_t[joining] = -1
+        self.anchors.release(joining)
         self.found[joining] = self.tracked[joining] = True
-        self.flag.streak[joining] = 0
+        self.flag.join(joining)
         self.own.join(joining)
         self.velocity[joining] = 0.0
         if self.fine is not None:
@@ -193,6 +193,7 @@ class S3Session(OnlineSession):
         """Points idx[sure] are found at xy[sure] (xy (n, 2) px) with visibility probability
         prob[sure]: visible there, off their anchors, chaining on from there."""
         at = idx[sure]
-        self.xy[at], self.anchors.anchor_t[at], self.prob[at] = xy[sure], -1, prob[sure]
+        self.anchors.release(at)
+        self.xy[at], self.prob[at] = xy[sure], prob[sure]
         self.found[at] = self.visible[at] = self.tracked[at] = True
         self._move_references(idx, sure, fine)

@@ -97,6 +97,9 @@ class ReportedFlag:
         self.opt = opt
         self.streak = np.zeros(n, np.int64)
 
+    def join(self, joining: np.ndarray) -> None:
+        self.streak[joining] = 0
+
     def __call__(self, idx: np.ndarray, on: np.ndarray, ok: np.ndarray, seen: np.ndarray,
                  was_visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points idx (n,) (on: on the frame; ok: and consistent; seen: the reported

@@ -40,6 +40,11 @@ class Anchors:
             self.anchor_t[idx[lost]], self.anchor_xy[idx[lost]] = t - 1, old[lost]
         self.anchor_t[idx[~was_found & found]] = -1
 
+    def release(self, at: np.ndarray) -> None:
+        """Points `at` (an (N,) mask or indices) chain on, without an anchor (they joined, or
+        were found)."""
+        self.anchor_t[at] = -1
+
     def due(self, t: int) -> list[int]:
         """Anchor frames, oldest first, whose points try re-finding on frame t: older than
         the previous frame, every `refind_every` frames after the anchor."""
