@@ -14,7 +14,7 @@ from s3tracker.tracking.s3.options import DEFAULTS, FLAT, GROUPS
 
 def test_every_flat_keyword_belongs_to_exactly_one_group():
     names = [f.name for cls in GROUPS.values() for f in fields(cls)]
-    assert len(names) == len(set(names)) == len(FLAT) == 31
+    assert len(names) == len(set(names)) == len(FLAT) == 32
     assert set(S3Options().flat()) == set(FLAT) and S3Options().flat() == DEFAULTS
 
 
@@ -51,7 +51,8 @@ def test_every_field_is_checked_with_a_message_naming_it(bad, word):
                                          ({"references": "direct", "milestone_every": 4}, "milestone_every"),
                                          ({"cycle_threshold": 3.0}, "cycle_threshold"),
                                          ({"max_refine": 1.0}, "max_refine"),
-                                         ({"fine": False, "guess": "velocity"}, "guess")])
+                                         ({"fine": False, "guess": "velocity"}, "guess"),
+                                         ({"cycle_override": False, "override_threshold": 0.8}, "override_threshold")])
 def test_a_setting_that_would_do_nothing_is_refused(given, idle):
     assert list(idle_options(given)) == [idle]
     with pytest.raises(InputError, match=f"would do nothing: {idle} "):

@@ -60,6 +60,20 @@ def test_the_found_decision_has_hysteresis_and_the_reported_flag_comes_back_afte
     assert vis.tolist() == [True, True, True, False]                   # the second frame in a row at 0.5
 
 
+def test_a_look_at_the_override_threshold_outweighs_a_failed_cycle_check():
+    on, failed, visible = np.ones(3, bool), np.zeros(3, bool), np.ones(3, bool)
+    prob = np.array([0.3, 0.6, 0.98], np.float32)
+    vis, reported = ReportedFlag(3, VisibilityOptions())(np.arange(3), on, failed, prob, visible)
+    assert vis.tolist() == [False, True, True] and reported.tolist() == [0.0, prob[1], prob[2]]
+    vis, _ = ReportedFlag(3, VisibilityOptions(override_threshold=0.97))(np.arange(3), on, failed, prob, visible)
+    assert vis.tolist() == [False, False, True]
+    vis, _ = ReportedFlag(3, VisibilityOptions(cycle_override=False))(np.arange(3), on, failed, prob, visible)
+    assert not vis.any()
+    left = np.array([True, True, False])                               # off the frame: never by the look
+    assert ReportedFlag(3, VisibilityOptions())(np.arange(3), left, failed, prob, visible)[0].tolist() == \
+        [False, True, False]
+
+
 def test_a_point_moves_on_its_own_after_own_after_refusals_that_leave_its_neighbours():
     own = OwnMotion(2, SupportOptions(own_after=2))
     idx, sure = np.arange(2), np.ones(2, bool)

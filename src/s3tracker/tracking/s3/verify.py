@@ -8,7 +8,8 @@ visible point is lost below `classifier_threshold`, a hidden one is found again 
 reported (`ReportedFlag`) also asks a recent look of the point, K to 2K frames old
 (`appearance_lag`), so that a slow real change of look does not pass for an occluder; a
 hidden point is visible again after `refind_frames` frames in a row consistent and at
-`classifier_threshold`; and a sure look outweighs a failed cycle check (`cycle_override`).
+`classifier_threshold`; and a look at `override_threshold` outweighs a failed cycle check
+(`cycle_override`): the check says the match is ambiguous, not that the point is hidden.
 The reported flag moves no position (docs/visibility_real.md).
 """
 
@@ -106,7 +107,7 @@ class ReportedFlag:
         probability (n,); was_visible: the last flag) -> (visible (n,), the reported
         probability (n,), 0 where the check failed)."""
         if self.opt.cycle_override:
-            ok = ok | (on & (seen >= self.opt.refind_threshold))
+            ok = ok | (on & (seen >= self.opt.override_threshold))
         self.streak[idx] = np.where(ok & (seen >= self.opt.classifier_threshold), self.streak[idx] + 1, 0)
         visible = hysteresis(ok, seen, was_visible, self.opt)
         if self.opt.refind_frames:
