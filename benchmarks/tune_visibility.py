@@ -22,7 +22,8 @@ frame or only after 4 or 8 samples of motion, against the default 2), the fine s
 low-pass off or doubled, and refinement on/off.
 `--sweep decision`: the reported flag's parts added one at a time from the decision
 before 2026-12-18 (`docs/visibility_real.md`), then its recent look (`appearance_lag`) and
-its way back (`refind_frames`) on either side of the default.
+its way back (`refind_frames`) on either side of the default, and the look that outweighs
+a failed cycle check (`override_threshold`) at 0.8 and at 0.97 (the bar before 2026-12-19).
 `--sweep instruments` (with `--instrument-points`; seeds 904-911 are the first eight with an
 instrument in view at frame 0): keeping a point's own match against its neighbours'
 motion (`own_after`), scored on the instrument points apart.
@@ -111,6 +112,8 @@ DECISION_SETTINGS: list[tuple[str, str, dict]] = [
     ("back only at the re-find bar", "s3", {"refind_frames": 0, "cycle_override": False}),
     ("back after 2 frames seen", "s3", {"refind_frames": 2, "cycle_override": False}),
     ("back after 5 frames seen", "s3", {"refind_frames": 5, "cycle_override": False}),
+    ("a look at 0.97 outweighs the cycle check (before 2026-12-19)", "s3", {"override_threshold": 0.97}),
+    ("a look at 0.8 outweighs the cycle check", "s3", {"override_threshold": 0.8}),
 ]
 INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
     ("lk", "lk", {}),
