@@ -181,9 +181,16 @@ def _moved(cells: dict, clip: str, t: int, i: int, xy: np.ndarray, width: int) -
     return _judged(cells, clip, t, i, xy, width) is None
 
 
+def label_counts(cells: dict) -> dict[str, int]:
+    """How many judgements of each label the cells hold, every position of a cell counted."""
+    labels = [j["label"] for frames in cells.values() for pts in frames.values() for c in pts.values()
+              for j in [c] + c.get("more", [])]
+    return {name: labels.count(name) for name in LABEL_NAMES}
+
+
 def merge(args: argparse.Namespace) -> int:
     """Judgements of a `render --moved-only` template (its "label"s filled in) join the
-    labels as further positions of their cells ("more")."""
+    labels as further positions of their cells ("more"); "counts" is counted again."""
     doc = json.loads(Path(args.labels).read_text())
     new = json.loads(Path(args.judged).read_text())
     added = 0
@@ -195,6 +202,7 @@ def merge(args: argparse.Namespace) -> int:
                                      f"of {', '.join(LABEL_NAMES)}")
                 doc["cells"][clip][t][i].setdefault("more", []).append({"xy": cell["xy"], "label": cell["label"]})
                 added += 1
+    doc["counts"] = label_counts(doc["cells"])
     Path(args.labels).write_text(json.dumps(doc, indent=1))
     print(f"{added} judgements added to {args.labels}")
     return 0

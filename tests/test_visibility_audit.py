@@ -63,6 +63,7 @@ def test_the_committed_labels_are_complete_and_on_the_audit_frames():
         assert sorted(int(t) for t in frames) == audit.audit_frames(lengths[clip])
         for pts in frames.values():
             assert all(len(c["xy"]) == 2 for c in pts.values())
+    assert doc["counts"] == audit.label_counts(doc["cells"])
 
 
 def test_score_end_to_end_on_a_shared_clip(shared_data, tmp_path, capsys):
@@ -93,6 +94,7 @@ def test_a_cell_judged_at_several_positions_answers_for_the_nearest(tmp_path, ca
     cells = audit._read_labels(labels)
     assert audit._judged(cells, "clip", 5, 0, np.array([30.5, 10.0]), 640) == "o"
     assert audit._judged(cells, "clip", 5, 0, np.array([10.5, 10.0]), 640) == "v"
+    assert json.loads(labels.read_text())["counts"] == {"v": 1, "o": 1, "l": 0, "?": 0}
     judged.write_text(json.dumps({"clip": {"5": {"0": {"xy": [50.0, 10.0], "label": ""}}}}))
     assert audit.main(["merge", str(judged), "--labels", str(labels)]) == 2     # a cell left unjudged
     assert "not one of" in capsys.readouterr().err
