@@ -105,7 +105,7 @@ class ReportedFlag:
                  was_visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points idx (n,) (on: on the frame; ok: and consistent; seen: the reported
         probability (n,); was_visible: the last flag) -> (visible (n,), the reported
-        probability (n,), 0 where the check failed)."""
+        probability (n,), 0 where the check failed and no look outweighed it)."""
         if self.opt.cycle_override:
             ok = ok | (on & (seen >= self.opt.override_threshold))
         self.streak[idx] = np.where(ok & (seen >= self.opt.classifier_threshold), self.streak[idx] + 1, 0)
