@@ -9,7 +9,8 @@ reported (`ReportedFlag`) also asks a recent look of the point, K to 2K frames o
 (`appearance_lag`), so that a slow real change of look does not pass for an occluder; a
 hidden point is visible again after `refind_frames` frames in a row consistent and at
 `classifier_threshold`; and a look at `override_threshold` outweighs a failed cycle check
-(`cycle_override`): the check says the match is ambiguous, not that the point is hidden.
+(`cycle_override`): the check says the match is ambiguous, not that the point is hidden
+(at the defaults, both bars 0.5, it no longer changes the flag, only zeroes the probability).
 The reported flag moves no position (docs/visibility_real.md).
 """
 
