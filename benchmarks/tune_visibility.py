@@ -26,7 +26,8 @@ its way back (`refind_frames`) on either side of the default, and the look that 
 a failed cycle check (`override_threshold`) at 0.8 and at 0.97 (the bar before 2026-12-19).
 `--sweep instruments` (with `--instrument-points`; seeds 904-911 are the first eight with an
 instrument in view at frame 0): keeping a point's own match against its neighbours'
-motion (`own_after`), scored on the instrument points apart.
+motion (`own_after`), and neighbours weighed by how alike their moves have been
+(`motion_tau`, `motion_memory`), scored on the instrument points apart.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
@@ -120,9 +121,19 @@ INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
     ("s3 (defaults)", "s3", {}),
     ("no neighbour support", "s3", {"support": False}),
     ("no slip check", "s3", {"slip_threshold": 0.0}),
+    ("support by distance only", "s3", {"motion_tau": 0.0}),
     ("own motion after 2 slips", "s3", {"own_after": 2}),
     ("own motion after 3 slips", "s3", {"own_after": 3}),
     ("own motion after 5 slips", "s3", {"own_after": 5}),
+    ("alike motion, tau 0.5", "s3", {"motion_tau": 0.5}),
+    ("alike motion, tau 1", "s3", {"motion_tau": 1.0}),
+    ("alike motion, tau 2", "s3", {"motion_tau": 2.0}),
+    ("alike motion, tau 2.5", "s3", {"motion_tau": 2.5}),
+    ("alike motion, tau 3", "s3", {"motion_tau": 3.0}),
+    ("alike motion, tau 4", "s3", {"motion_tau": 4.0}),
+    ("alike motion, tau 6", "s3", {"motion_tau": 6.0}),
+    ("alike motion, tau 4, memory 4", "s3", {"motion_tau": 4.0, "motion_memory": 4}),
+    ("alike motion, tau 4, memory 16", "s3", {"motion_tau": 4.0, "motion_memory": 16}),
 ]
 SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS, "decision": DECISION_SETTINGS,
           "instruments": INSTRUMENT_SETTINGS}

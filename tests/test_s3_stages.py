@@ -8,7 +8,7 @@ from s3tracker.tracking.s3.frame import low_pass
 from s3tracker.tracking.s3.groups import RedetectOptions, RollbackOptions, SupportOptions, VisibilityOptions
 from s3tracker.tracking.s3.recover.redetect import REDETECT_MIN_POINTS, Redetection
 from s3tracker.tracking.s3.recover.rollback import Anchors
-from s3tracker.tracking.s3.support import OwnMotion, has_support
+from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, carried, has_support
 from s3tracker.tracking.s3.verify import ReportedFlag, hysteresis
 
 from conftest import texture
@@ -84,6 +84,27 @@ def test_a_point_moves_on_its_own_after_own_after_refusals_that_leave_its_neighb
     assert not own.update(idx, np.zeros((2, 2), np.float32), refused, np.zeros(2, bool), 3.0).any()  # unsure: off
     own.join(np.array([True, True]))
     assert not own.own.any() and not own.slips.any()
+
+
+def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():
+    alike = MotionAffinity(6, SupportOptions(motion_tau=1.0, motion_memory=4))
+    idx = np.arange(6)
+    assert np.array_equal(alike.weights(idx, idx), np.ones((6, 6)))
+    move = np.array([[3.0, 0]] * 3 + [[0.0, 0]] * 3, np.float32)    # points 0-2 move alike, 3-5 otherwise
+    for _ in range(6):
+        alike.update(idx, move, sample_px=1.0)
+    w = alike.weights(idx, idx)
+    assert w[0, 1] == 1.0 and w[0, 3] < 0.05 and np.allclose(w, w.T)
+    once = MotionAffinity(2, SupportOptions(motion_tau=1.0, motion_memory=4))
+    once.update(np.arange(2), move[2:4], sample_px=1.0)
+    assert once.weights(np.arange(2), np.arange(2))[0, 1] > 5 * w[0, 3]   # one different move (a slip) weighs less
+    old = np.array([[0.0, 0], [2, 0], [0, 2], [2, 2], [-2, 0], [0, -2]])
+    free = carried(old, old + move, np.ones(6, bool), old, 20.0, exclude_self=True)
+    kept = carried(old, old + move, np.ones(6, bool), old, 20.0, exclude_self=True, same=w)
+    assert free[0, 0] == 0.0 and kept[0, 0] == 3.0      # carried by the many, or by those that moved alike
+    alike.join(np.array([False, False, False, True, False, False]))
+    assert alike.weights(idx, idx)[0, 3] == 1.0
+    assert MotionAffinity(3, SupportOptions()).weights(idx, idx) is None           # off by default
 
 
 def test_support_means_about_one_neighbour_within_a_sigma():

@@ -404,7 +404,7 @@ def _tinted(frames: int = 24, width: int = 160, height: int = 128) -> np.ndarray
     return np.stack(out)
 
 
-def test_with_own_after_a_point_on_an_instrument_keeps_its_own_matches():
+def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_or_own_after():
     from s3tracker.data.synthetic import instrument_points, render_clip
 
     clip = render_clip(905, 16, 320, 256, points=16)            # a validation seed with an instrument in view
@@ -412,12 +412,13 @@ def test_with_own_after_a_point_on_an_instrument_keeps_its_own_matches():
     both = np.concatenate([clip.queries, queries])
     n = len(clip.queries)
 
-    def error(own_after):
-        tracks = make_tracker("s3", own_after=own_after).track(clip.frames, both).tracks
+    def error(**options):
+        tracks = make_tracker("s3", **options).track(clip.frames, both).tracks
         return np.linalg.norm(tracks[:, n:] - truth, axis=2).mean()
 
-    dragged, own = error(0), error(2)                             # the tissue drags them by default
-    assert own < dragged / 2 and own < 5
+    dragged = error(motion_tau=0.0)                               # by distance alone the tissue drags them
+    assert error(motion_tau=2.5) < dragged / 2
+    assert error(motion_tau=0.0, own_after=2) < min(dragged / 2, 5)
 
 
 def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():

@@ -121,20 +121,26 @@ class SupportOptions:
     """Neighbour support (when `support`): support_sigma (x frame width), slip_threshold (fine
     samples; 0: no slip check), guess ("coarse": the neighbours' coarse matches on this
     frame, "velocity": their moves on the previous one), own_after (frames in a row a sure
-    match is refused as a slip before the point moves on its own; 0: never)."""
+    match is refused as a slip before the point moves on its own; 0: never), motion_tau
+    (fine samples: a neighbour whose matched moves have differed from the point's by that
+    much, root-mean-square over the last `motion_memory` frames, carries it at weight
+    exp(-1/2); 0: by distance only)."""
 
     support: bool = True
     support_sigma: float = 0.2
     slip_threshold: float = 3.0
     guess: str = "coarse"
     own_after: int = 0
+    motion_tau: float = 0.0
+    motion_memory: int = 8
 
     def __post_init__(self):
         _check_types(self)
         if self.guess not in GUESSES:
             raise InputError(f"guess must be one of {', '.join(GUESSES)}, got {self.guess!r}")
         _require(self, "positive", "support_sigma")
-        _require(self, "at least 0", "slip_threshold", "own_after")
+        _require(self, "at least 0", "slip_threshold", "own_after", "motion_tau")
+        _require(self, "at least 1", "motion_memory")
 
 
 @dataclass(frozen=True)

@@ -13,12 +13,12 @@ import torch
 from s3tracker.errors import InputError
 from s3tracker.tracking.base import OnlineSession, inside
 from s3tracker.tracking.s3.frame import Frame, Geometry, LazyPair, Networks, read_frame
-from s3tracker.tracking.s3.match import Match, Matcher
+from s3tracker.tracking.s3.match import Matcher
 from s3tracker.tracking.s3.options import S3Options
 from s3tracker.tracking.s3.recover.redetect import Redetection
 from s3tracker.tracking.s3.recover.rollback import Anchors
 from s3tracker.tracking.s3.refine import FineMatch, FineStage
-from s3tracker.tracking.s3.support import OwnMotion, carried, slipped
+from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, carried, slipped
 from s3tracker.tracking.s3.verify import Looks, ReportedFlag, hysteresis
 
 
@@ -31,6 +31,7 @@ class S3Session(OnlineSession):
         n = len(self.queries)
         self.nets, self.opt = nets, opt
         self.geo: Geometry | None = None               # the video's scales, from its first frame
+        self.sigma = 0.0                               # px, neighbour support's (from the geometry)
         self.matcher: Matcher | None = None            # the matching stages (need the geometry)
         self.prev: Frame | None = None                 # the previous frame
         self.velocity = np.zeros((n, 2), np.float32)   # (N, 2) px, each point's last move on the frame
@@ -41,6 +42,7 @@ class S3Session(OnlineSession):
         self.looks = Looks(nets.classifier, opt.check, n) if nets.classifier is not None else None
         self.flag = ReportedFlag(n, opt.check)
         self.own = OwnMotion(n, opt.neighbours)
+        self.alike = MotionAffinity(n, opt.neighbours)
         self.anchors = Anchors(n, opt.rollback)
         self.redetection = Redetection(opt.redetection, opt.fine_stage.chain_step, opt.check.refind_threshold) \
             if nets.fine is not None and opt.check.visibility else None
@@ -48,6 +50,7 @@ class S3Session(OnlineSession):
     def _read(self, frame: np.ndarray) -> Frame:
         if self.geo is None:
             self.geo = Geometry.of(self.nets, *frame.shape[:2])
+            self.sigma = self.opt.neighbours.support_sigma * self.geo.width
             self.matcher = Matcher(self.nets, self.opt, self.geo, self.fine, self.looks, self.timer)
         elif frame.shape[:2] != (self.geo.height, self.geo.width):
             raise InputError(f"frame {self.t} is {frame.shape[1]}x{frame.shape[0]}, the video's first "
@@ -61,8 +64,8 @@ class S3Session(OnlineSession):
         idx = np.flatnonzero(joining)
         self.anchors.release(joining)
         self.found[joining] = self.tracked[joining] = True
-        self.flag.join(joining)
-        self.own.join(joining)
+        for part in (self.flag, self.own, self.alike):
+            part.join(joining)
         self.velocity[joining] = 0.0
         if self.fine is not None:
             self.fine.join(self.prev.full, idx, self.xy[joining], len(self.queries))
@@ -76,7 +79,7 @@ class S3Session(OnlineSession):
         cur = self._read(frame)
         idx, old, was_found, found = self._chain(cur)
         if self.opt.check.visibility:
-            sigma = self._sigma() if self.opt.neighbours.support else None
+            sigma = self.sigma if self.opt.neighbours.support else None
             self.anchors.lose(idx, old, self.xy[idx], was_found, found, sigma, self.t, (self.prev.enc, self.prev.gray))
         for a in self.anchors.due(self.t):
             self._refind(a, cur)
@@ -85,9 +88,6 @@ class S3Session(OnlineSession):
             self._redetect(q, cur)
         self.anchors.prune()
         self.prev = cur
-
-    def _sigma(self) -> float:
-        return self.opt.neighbours.support_sigma * self.geo.width
 
     def _chain(self, cur: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every started point from the previous frame to `cur`, positions and flags updated
@@ -103,7 +103,8 @@ class S3Session(OnlineSession):
         if len(v):
             new[v], on[v], ok[v], prob[v] = self._chain_tracked(pair, cur, idx[v], old[v])
         if len(h):
-            new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, cur, idx[h], old[h], old[v], new[v], on[v])
+            new[h], on[h], ok[h], prob[h] = self._chain_off_frame(pair, cur, idx[h], old[h], idx[v], old[v], new[v],
+                                                                  on[v])
         found = hysteresis(ok, prob[:, 0], was_found, self.opt.check)     # ok: on the frame and consistent
         visible, reported = self.flag(idx, on, ok, prob[:, 1], was_visible)
         if self.prob is not None:
@@ -123,22 +124,23 @@ class S3Session(OnlineSession):
         the neighbours' moves carry a point, and a slipped point is put (and judged) there
         instead (`support`); a point that moves on its own keeps its matches."""
         s, own = self.opt.neighbours, self.own.own[idx]
-        guess = None
+        guess, alike = None, self.alike.weights(idx, idx)
         if s.support:
             if s.guess == "velocity" and self.fine is not None:     # without it, the coarse
                 moved = old + self.velocity[idx]                    # matches are the motion
             else:
                 moved = self.matcher.coarse(pair, old)
-            guess = carried(old, moved, ~own, old, self._sigma())
+            guess = carried(old, moved, ~own, old, self.sigma, same=alike)
             guess[own] = old[own] + self.velocity[idx[own]]
         m = self.matcher.match(pair, self.prev.gray, cur, old, idx, guess=guess)
         new, ok, prob = m.xy, m.ok, m.prob
         on = keep = inside(new, self.geo.width, self.geo.height)
+        raw = new - old                                  # the matched moves, before any slip
         if s.support and s.slip_threshold > 0:
             direct = m.fine.direct if m.fine is not None else np.zeros(len(idx), bool)
             limit = s.slip_threshold * self.geo.sample_px
             slip, pred = slipped(old, new, on & ~own, direct, self.queries[idx, 1:3].astype(np.float32),
-                                 self.query_t[idx], limit, self._sigma())
+                                 self.query_t[idx], limit, self.sigma, alike)
             if s.own_after:
                 sure = ok & (prob[:, 0] >= self.opt.check.classifier_threshold)
                 slip &= ~self.own.update(idx, new - pred, slip & sure, sure, limit)
@@ -148,17 +150,19 @@ class S3Session(OnlineSession):
                 fine = self.fine.at(m.fine, cur.full, which, pred[which]) if m.fine is not None else None
                 ok[which], prob[which] = self.matcher.verify(pair, self.prev.gray, cur, old[which], idx[which],
                                                              pred[which], fine)
+        self.alike.update(idx[on], raw[on], self.geo.sample_px)
         self._move_references(idx, keep, m.fine)
         return new, on, ok, prob
 
-    def _chain_off_frame(self, pair: LazyPair, cur: Frame, idx: np.ndarray, old: np.ndarray,
+    def _chain_off_frame(self, pair: LazyPair, cur: Frame, idx: np.ndarray, old: np.ndarray, t_idx: np.ndarray,
                          t_old: np.ndarray, t_new: np.ndarray, t_on: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Points idx at old (n, 2) that had left the frame, given the on-frame points' move
-        t_old -> t_new (k, 2) (t_on (k,): still on it) -> as `_chain_tracked`. With support,
-        each is carried by its neighbours and searched for there (the match counts once it
-        lands on the frame); without support nearby it is chained by its coarse match."""
-        guess = carried(t_old, t_new, t_on, old, self._sigma()) if self.opt.neighbours.support else None
+        """Points idx at old (n, 2) that had left the frame, given the on-frame points t_idx's
+        move t_old -> t_new (k, 2) (t_on (k,): still on it) -> as `_chain_tracked`. With
+        support, each is carried by its neighbours and searched for there (the match counts
+        once it lands on the frame); without support nearby it is chained by its coarse match."""
+        guess = carried(t_old, t_new, t_on, old, self.sigma, same=self.alike.weights(idx, t_idx)) \
+            if self.opt.neighbours.support else None
         m = self.matcher.match(pair, self.prev.gray, cur, old, idx, guess=guess)
         new = m.xy
         on = inside(new, self.geo.width, self.geo.height)
@@ -173,11 +177,10 @@ class S3Session(OnlineSession):
             self.fine.move(idx, keep, fine, self.t, self.geo.sample_px)
 
     def _refind(self, a: int, cur: Frame) -> None:
-        """The points of anchor frame a, matched from it directly, are found where the match
-        passes the cycle check and `refind_threshold`."""
+        """Anchor frame a's points, matched from it directly, are found where that passes the check."""
         hid, xy, enc, gray = self.anchors.points(a)
         pair = LazyPair(self.nets.model, enc, cur.enc, self.timer, "rollback transformer")
-        m: Match = self.matcher.match(pair, gray, cur, xy, hid, chained=False)
+        m = self.matcher.match(pair, gray, cur, xy, hid, chained=False)
         self._found(hid, m.ok & (m.prob[:, 0] >= self.opt.check.refind_threshold), m.xy, m.prob[:, 1], m.fine)
 
     def _redetect(self, q: int, cur: Frame) -> None:
@@ -190,8 +193,7 @@ class S3Session(OnlineSession):
 
     def _found(self, idx: np.ndarray, sure: np.ndarray, xy: np.ndarray, prob: np.ndarray,
                fine: FineMatch | None) -> None:
-        """Points idx[sure] are found at xy[sure] (xy (n, 2) px) with visibility probability
-        prob[sure]: visible there, off their anchors, chaining on from there."""
+        """Points idx[sure] are found at xy[sure] (n, 2) px, look prob[sure]: visible, chaining from there."""
         at = idx[sure]
         self.anchors.release(at)
         self.xy[at], self.prob[at] = xy[sure], prob[sure]

@@ -33,8 +33,8 @@ def carried(old: np.ndarray, new: np.ndarray, moved_ok: np.ndarray, at: np.ndarr
     """Where points at `at` (m, 2) px are carried by the move old -> new (k, 2) px of the
     points with moved_ok (k,): at + the weighted median (per axis) of their displacements ->
     (m, 2) px; NaN rows without support. `exclude_self`: at is old, and each point is
-    carried by the others only; `same` (m, k) bool: the pairs allowed to carry (all by
-    default)."""
+    carried by the others only; `same` (m, k) bool or float: the pairs allowed to carry, or
+    a factor on each pair's weight (`MotionAffinity.weights`; all at 1 by default)."""
     out = np.full_like(at, np.nan)
     if not moved_ok.any():
         return out
@@ -54,15 +54,17 @@ def carried(old: np.ndarray, new: np.ndarray, moved_ok: np.ndarray, at: np.ndarr
 
 
 def slipped(old: np.ndarray, new: np.ndarray, on: np.ndarray, direct: np.ndarray, start: np.ndarray,
-            query_t: np.ndarray, limit: float, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+            query_t: np.ndarray, limit: float, sigma: float, alike: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
     """Points moved old -> new (n, 2) px (on (n,): still on the frame; direct (n,): the
     position is the direct match from the query frame; start (n, 2) px, query_t (n,): their
-    queries) -> (slipped (n,), where their neighbours' moves carry them (n, 2) px). A point
-    slips when its move leaves its neighbours' by more than `limit` px, unless its position
-    is a direct match that agrees as closely with its neighbours' motion since their query
-    frame (the same frame as its own): chained tracks drift apart, and the direct match that
-    brings one back leaves its neighbours' move on that frame without leaving the tissue."""
-    pred = carried(old, new, on, old, sigma, exclude_self=True)
+    queries; alike (n, n): `MotionAffinity.weights`, or None) -> (slipped (n,), where their
+    neighbours' moves carry them (n, 2) px). A point slips when its move leaves its
+    neighbours' by more than `limit` px, unless its position is a direct match that agrees as
+    closely with its neighbours' motion since their query frame (the same frame as its own):
+    chained tracks drift apart, and the direct match that brings one back leaves its
+    neighbours' move on that frame without leaving the tissue."""
+    pred = carried(old, new, on, old, sigma, exclude_self=True, same=alike)
     slip = on & (np.linalg.norm(new - pred, axis=1) > limit)
     if (slip & direct).any():
         field = carried(start, new, on, start, sigma, exclude_self=True, same=query_t[:, None] == query_t[None])
@@ -101,3 +103,37 @@ class OwnMotion:
         own = sure & (self.own[idx] | ((self.slips[idx] >= self.opt.own_after) & away))
         self.own[idx] = own
         return own
+
+
+class MotionAffinity:
+    """How alike the points' own moves have been (`motion_tau` > 0), so that a neighbour
+    that moves otherwise (the tissue under an instrument's tip) carries a point less: d (N,
+    N), each pair's moving average (over about `motion_memory` frames) of the squared
+    difference of their matched moves on a frame, in fine samples^2; the weight factor is
+    exp(-d / 2 tau^2). Off (`motion_tau` 0): every factor 1."""
+
+    def __init__(self, n: int, opt: SupportOptions):
+        self.opt = opt
+        self.d = np.zeros((n, n), np.float32) if opt.motion_tau > 0 else None
+
+    def join(self, joining: np.ndarray) -> None:
+        if self.d is not None:
+            self.d[joining] = 0.0
+            self.d[:, joining] = 0.0
+
+    def weights(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
+        """(len(rows), len(cols)) weight factors of the points cols carrying the points rows
+        (indices), or None when off."""
+        if self.d is None:
+            return None
+        return np.exp(-self.d[np.ix_(rows, cols)] / (2 * self.opt.motion_tau ** 2))
+
+    def update(self, idx: np.ndarray, move: np.ndarray, sample_px: float) -> None:
+        """Points idx (n,) matched with moves (n, 2) px on this frame."""
+        if self.d is None or len(idx) < 2:
+            return
+        m = move / sample_px
+        sq = ((m[:, None] - m[None]) ** 2).sum(-1)
+        a = 1.0 / self.opt.motion_memory
+        block = np.ix_(idx, idx)
+        self.d[block] = (1 - a) * self.d[block] + a * sq
