@@ -164,8 +164,7 @@ class S3Session(OnlineSession):
         guess = carried(t_old, t_new, t_on, old, self.sigma, same=self.alike.weights(idx, t_idx)) \
             if self.opt.neighbours.support else None
         m = self.matcher.match(pair, self.prev.gray, cur, old, idx, guess=guess)
-        new = m.xy
-        on = inside(new, self.geo.width, self.geo.height)
+        new, on = m.xy, inside(m.xy, self.geo.width, self.geo.height)
         self._move_references(idx, on, m.fine)
         if guess is not None:
             away = np.isfinite(guess[:, 0]) & ~on
