@@ -139,6 +139,19 @@ SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETT
           "instruments": INSTRUMENT_SETTINGS}
 
 
+def build(name: str, options: dict, fine_checkpoint: str | None = None):
+    """One row's tracker: `make_tracker` with the row's options ("classifier": False drops
+    the visibility classifier; `fine_checkpoint`, other fine-stage weights for the s3 rows)."""
+    options = dict(options)
+    use_classifier = options.pop("classifier", True)
+    if fine_checkpoint and name.startswith("s3"):
+        options["fine_checkpoint"] = fine_checkpoint
+    tracker = make_tracker(name, **options)
+    if not use_classifier:
+        tracker.classifier = None
+    return tracker
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--clips", type=int, default=6, help=f"validation clips, seeds {VALIDATION.start}.. (6)")
@@ -180,13 +193,7 @@ def main() -> None:
                                                              args.instrument_points else "") + " s |"
     print(head + "\n" + "|---" * (head.count("|") - 1) + "|")
     for label, name, options in rows:
-        options = dict(options)
-        use_classifier = options.pop("classifier", True)
-        if args.fine_checkpoint and name.startswith("s3"):
-            options["fine_checkpoint"] = args.fine_checkpoint
-        tracker = make_tracker(name, **options)
-        if not use_classifier:
-            tracker.classifier = None
+        tracker = build(name, options, args.fine_checkpoint)
         start, per_clip, per_instr, dists = time.perf_counter(), [], [], []
         for c, e in zip(clips, extra):
             n = len(c.queries)

@@ -73,3 +73,12 @@ def test_tune_visibility_runs_only_the_rows_asked_for_on_the_seeds_asked_for():
     for bad in (["--only", "no such row"], ["--first", "999", "--clips", "2"], ["--without", "rain"]):
         proc = subprocess.run(base + bad, capture_output=True, text=True, timeout=HANG_S)
         assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_every_sweep_row_is_a_valid_tracker_setting():
+    tune = load_benchmark("tune_visibility")
+    for sweep, rows in tune.SWEEPS.items():
+        labels = [label for label, _, _ in rows]
+        assert len(labels) == len(set(labels)), sweep
+        for _, name, options in rows:         # a typo or an idle option is refused here, not mid-sweep
+            assert tune.build(name, options).name == name
