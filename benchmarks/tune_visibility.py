@@ -115,6 +115,9 @@ DECISION_SETTINGS: list[tuple[str, str, dict]] = [
     ("back after 5 frames seen", "s3", {"refind_frames": 5, "cycle_override": False}),
     ("a look at 0.97 outweighs the cycle check (before 2026-12-19)", "s3", {"override_threshold": 0.97}),
     ("a look at 0.8 outweighs the cycle check", "s3", {"override_threshold": 0.8}),
+    ("recent look kept at 0.9", "s3", {"recent_threshold": 0.9}),
+    ("recent look kept at 0.8", "s3", {"recent_threshold": 0.8}),
+    ("recent look kept at 0.97 (before 2026-12-20)", "s3", {"recent_threshold": 0.97}),
 ]
 INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
     ("lk", "lk", {}),

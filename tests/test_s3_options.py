@@ -14,7 +14,7 @@ from s3tracker.tracking.s3.options import DEFAULTS, FLAT, GROUPS
 
 def test_every_flat_keyword_belongs_to_exactly_one_group():
     names = [f.name for cls in GROUPS.values() for f in fields(cls)]
-    assert len(names) == len(set(names)) == len(FLAT) == 34
+    assert len(names) == len(set(names)) == len(FLAT) == 35
     assert set(S3Options().flat()) == set(FLAT) and S3Options().flat() == DEFAULTS
 
 
@@ -36,6 +36,7 @@ def test_flat_keywords_and_whole_groups_build_the_same_options():
                                        ({"refind_every": 0}, "refind_every"), ({"consensus_share": 0}, "consensus_share"),
                                        ({"guess": "sideways"}, "guess"), ({"references": 1}, "references"),
                                        ({"motion_tau": -1.0}, "motion_tau"), ({"motion_memory": 0}, "motion_memory"),
+                                       ({"recent_threshold": 1.5}, "recent_threshold"),
                                        ({"fine": 1}, "fine"), ({"no_such_option": 1}, "no_such_option"),
                                        ({"neighbours": FineOptions()}, "neighbours")])
 def test_every_field_is_checked_with_a_message_naming_it(bad, word):
@@ -47,6 +48,7 @@ def test_every_field_is_checked_with_a_message_naming_it(bad, word):
                                          ({"support": False, "own_after": 2}, "own_after"),
                                          ({"slip_threshold": 0.0, "own_after": 2}, "own_after"),
                                          ({"support": False, "motion_tau": 1.0}, "motion_tau"),
+                                         ({"appearance_lag": 0, "recent_threshold": 0.8}, "recent_threshold"),
                                          ({"motion_tau": 0.0, "motion_memory": 4}, "motion_memory"),
                                          ({"visibility": False, "max_anchors": 4}, "max_anchors"),
                                          ({"visibility": False, "redetect_visible": False}, "redetect_visible"),

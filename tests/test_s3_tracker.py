@@ -431,6 +431,19 @@ def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():
     assert np.array_equal(old.tracks[:2], new.tracks[:2])
 
 
+def test_the_recent_look_follows_a_point_seen_at_recent_threshold():
+    frames = _tinted()
+    q = np.array([[0, x, y] for x in (40, 80, 110) for y in (40, 64, 90)], np.float64)
+
+    def run(bar):
+        res = _trained(recent_threshold=bar, appearance_lag=2).track(frames, q)
+        return res.tracks, res.visible[-1].mean()
+
+    (strict, strict_vis), (kept, kept_vis) = run(0.97), run(0.5)
+    assert kept_vis >= 0.8 and kept_vis > strict_vis + 0.2     # a look seen at 0.5 keeps up with the tint
+    assert np.array_equal(strict, kept)                        # the flag only: no position moves
+
+
 def test_visible_prob_is_reported_and_agrees_with_the_flags():
     frames = shifting(8, step=2.0)
     q = np.array([[0, 50, 50], [0, 80, 64], [3, 100, 80]], np.float64)

@@ -94,7 +94,8 @@ class VisibilityOptions:
     without the fine stage), classifier_threshold (a visible point is lost below it),
     refind_threshold (a hidden point is visible again at it). The reported flag:
     appearance_lag (frames; the recent look is K to 2K frames old; 0: the query patch only),
-    refind_frames (frames in a row at classifier_threshold that bring a hidden point back; 0:
+    recent_threshold (a visible point's look is kept as its next recent look where it is seen
+    at this probability), refind_frames (frames in a row at classifier_threshold that bring a hidden point back; 0:
     only refind_threshold does), cycle_override (a probability of at least override_threshold
     outweighs a failed cycle check)."""
 
@@ -103,6 +104,7 @@ class VisibilityOptions:
     classifier_threshold: float = 0.5
     refind_threshold: float = 0.97
     appearance_lag: int = 8
+    recent_threshold: float = 0.5
     refind_frames: int = 3
     cycle_override: bool = True
     override_threshold: float = 0.5
@@ -110,7 +112,8 @@ class VisibilityOptions:
     def __post_init__(self):
         _check_types(self)
         _require(self, "positive", "cycle_threshold")
-        _require(self, "in [0, 1]", "classifier_threshold", "refind_threshold", "override_threshold")
+        _require(self, "in [0, 1]", "classifier_threshold", "refind_threshold", "override_threshold",
+                 "recent_threshold")
         if self.refind_threshold < self.classifier_threshold:
             raise InputError("refind_threshold must be at least classifier_threshold")
         _require(self, "at least 0", "appearance_lag", "refind_frames")

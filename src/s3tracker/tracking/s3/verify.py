@@ -78,7 +78,7 @@ class Looks:
     @torch.inference_mode()
     def remember(self, idx: np.ndarray, xy: np.ndarray, sure: np.ndarray, t: int, image: torch.Tensor,
                  width: int) -> None:
-        """Points idx[sure] (visible at `refind_threshold` on frame t) whose pending look is at
+        """Points idx[sure] (visible at `recent_threshold` on frame t) whose pending look is at
         least `appearance_lag` frames old make it their recent look, and their patch at xy
         (n, 2) px the pending one: the recent look is K to 2K frames old."""
         if not self.opt.appearance_lag:
