@@ -30,7 +30,7 @@ import pytest
 from conftest import HANG_S, texture, write_moving_video
 from s3tracker import open_source
 from s3tracker.cli import main
-from s3tracker.data.fov import FieldOfView, auto_fov, grid_in_mask
+from s3tracker.data.fov import auto_fov, grid_in_mask
 from s3tracker.data.queries import grid_queries
 from s3tracker.data.video import VideoWriter
 from s3tracker.tracking import make_tracker
