@@ -178,8 +178,15 @@ def chunks(tmp_path_factory) -> list[bytes]:
     return frame_chunks(data, starts)
 
 
-def test_live_stream_add_and_drop_points_while_it_runs(browser, server, chunks, tmp_path):
-    stream = TcpServer(chunks, fps=6)
+@pytest.fixture(scope="module")
+def long_chunks(tmp_path_factory) -> list[bytes]:
+    """100 s of stream at 6 fps: it outlasts the clicks however loaded the machine is."""
+    data, starts = mpegts(write_moving_video(tmp_path_factory.mktemp("ts") / "long.mp4", frames=600))
+    return frame_chunks(data, starts)
+
+
+def test_live_stream_add_and_drop_points_while_it_runs(browser, server, long_chunks, tmp_path):
+    stream = TcpServer(long_chunks, fps=6)
     page = browser.new_page()
     page.goto(server)
     page.wait_for_function("window.s3.state.sid")
@@ -194,8 +201,11 @@ def test_live_stream_add_and_drop_points_while_it_runs(browser, server, chunks, 
     first = page.evaluate("s3.drawn().find(p => p.id === 0)")
     click_video(page, first["x"], first["y"])                                   # click a point: drop it
     page.wait_for_function("!s3.state.live.ids.includes(0)")
+    dropped_at = page.evaluate("s3.state.live.t")
+    page.wait_for_function(f"s3.state.live.t > {dropped_at}")               # a frame tracked without it
     shot(page, "live")
-    page.wait_for_function("document.getElementById('message').textContent.includes('the source ended')")
+    page.click("#stop")                                                          # the user ends the stream
+    page.wait_for_function("!s3.state.live.running")
     z = np.load(download(page, "npz", tmp_path / "live.npz"))
     assert z["ids"].tolist() == [0, 1, 2, 3, 4]
     assert z["dropped_t"][0] >= 0 and (z["dropped_t"][1:] == -1).all()
