@@ -95,9 +95,9 @@ class VisibilityOptions:
     refind_threshold (a hidden point is visible again at it). The reported flag:
     appearance_lag (frames; the recent look is K to 2K frames old; 0: the query patch only),
     recent_threshold (a visible point's look is kept as its next recent look where it is seen
-    at this probability), refind_frames (frames in a row at classifier_threshold that bring a hidden point back; 0:
-    only refind_threshold does), cycle_override (a probability of at least override_threshold
-    outweighs a failed cycle check)."""
+    at this probability), refind_frames (frames in a row at classifier_threshold that bring
+    a hidden point back; 0: only refind_threshold does), cycle_override (a probability of at
+    least override_threshold outweighs a failed cycle check)."""
 
     visibility: bool = True
     cycle_threshold: float = 6.0
