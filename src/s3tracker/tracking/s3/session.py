@@ -110,8 +110,7 @@ class S3Session(OnlineSession):
         if self.prob is not None:
             self.prob[idx] = reported
         if self.looks is not None:
-            self.looks.remember(idx, new, visible & (prob[:, 1] >= self.opt.check.recent_threshold), self.t,
-                                cur.image, self.geo.width)
+            self.looks.remember(idx, new, visible, prob[:, 1], self.t, cur.image, self.geo.width)
         moved = tracked & on
         self.velocity[idx[moved]] = new[moved] - old[moved]
         self.xy[idx], self.tracked[idx], self.found[idx], self.visible[idx] = new, on, found, visible

@@ -76,14 +76,15 @@ class Looks:
         return torch.stack([query, seen], 1).float().cpu().numpy()
 
     @torch.inference_mode()
-    def remember(self, idx: np.ndarray, xy: np.ndarray, sure: np.ndarray, t: int, image: torch.Tensor,
-                 width: int) -> None:
-        """Points idx[sure] (visible at `recent_threshold` on frame t) whose pending look is at
-        least `appearance_lag` frames old make it their recent look, and their patch at xy
-        (n, 2) px the pending one: the recent look is K to 2K frames old."""
+    def remember(self, idx: np.ndarray, xy: np.ndarray, visible: np.ndarray, seen: np.ndarray, t: int,
+                 image: torch.Tensor, width: int) -> None:
+        """Points idx (n,) reported visible (n,) on frame t and seen there at `recent_threshold`
+        (seen (n,): the reported probability) whose pending look is at least `appearance_lag`
+        frames old make it their recent look, and their patch at xy (n, 2) px the pending one:
+        the recent look is K to 2K frames old."""
         if not self.opt.appearance_lag:
             return
-        due = sure & (t - self.pending_t[idx] >= self.opt.appearance_lag)
+        due = visible & (seen >= self.opt.recent_threshold) & (t - self.pending_t[idx] >= self.opt.appearance_lag)
         if due.any():
             at = torch.from_numpy(idx[due]).to(self.recent.device)
             self.recent[at] = self.pending[at]
