@@ -180,8 +180,10 @@ def chunks(tmp_path_factory) -> list[bytes]:
 
 @pytest.fixture(scope="module")
 def long_chunks(tmp_path_factory) -> list[bytes]:
-    """100 s of stream at 6 fps: it outlasts the clicks however loaded the machine is."""
-    data, starts = mpegts(write_moving_video(tmp_path_factory.mktemp("ts") / "long.mp4", frames=600))
+    """100 s of stream at 6 fps: it outlasts the clicks however loaded the machine is. The
+    texture creeps (0.1 px a frame), so a point stays within the click radius of where the
+    test read it while the click travels, and in the frame for the whole stream."""
+    data, starts = mpegts(write_moving_video(tmp_path_factory.mktemp("ts") / "long.mp4", frames=600, step=0.1))
     return frame_chunks(data, starts)
 
 
