@@ -1,5 +1,8 @@
 """The s3 tracker's stages one at a time: frame scales and low-pass, the anchor bank, the
-re-detection schedule, the visibility decisions, points that move on their own."""
+re-detection schedule, the rule among reference sources, the visibility decisions, points
+that move on their own."""
+
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -37,7 +40,7 @@ def test_anchors_are_tried_every_refind_every_frames_and_bounded():
 
 
 def test_re_detection_keeps_the_newest_query_frames_and_serves_them_in_turn():
-    r = Redetection(RedetectOptions(redetect_every=2, max_query_frames=2), chain_step=2.0, refind_threshold=0.97)
+    r = Redetection(RedetectOptions(redetect_every=2, max_query_frames=2))
     r.join(0, "e0", REDETECT_MIN_POINTS - 1)                           # too few points for a consensus
     assert r.due(2) is None
     for t in (1, 2, 3):
@@ -110,3 +113,46 @@ def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():
 def test_support_means_about_one_neighbour_within_a_sigma():
     at = np.array([[0.0, 0.0]])
     assert has_support(at, np.array([[0.0, 0.0]]), 10.0) and not has_support(at, np.array([[30.0, 0.0]]), 10.0)
+
+
+class _Rule:
+    """A matcher as the rule sees it: 10 px between fine samples; the fine similarity of a
+    position is 1 - x / 100 and the classifier's query look 1 - y / 100 (a look-alike far to
+    the right or below looks less like the point)."""
+
+    def __init__(self, **options):
+        from s3tracker.tracking.base import SectionTimer
+        from s3tracker.tracking.s3.options import S3Options
+
+        self.opt, self.timer, self.looks = S3Options(**options), SectionTimer(), True
+        self.geo = SimpleNamespace(width=200, height=100, sample_px=10.0)
+        self.fine = SimpleNamespace(descriptors_at=lambda full, xy: xy,
+                                    similarity=lambda idx, desc: 1 - np.asarray(desc)[:, 0] / 100)
+
+    def classify(self, idx, xy, frame):
+        return np.stack([1 - xy[:, 1] / 100] * 2, 1)
+
+
+FRAME = SimpleNamespace(full=None, image=None)
+
+
+def test_one_rule_takes_a_candidate_from_another_frame_only_where_it_beats_the_track():
+    from s3tracker.tracking.s3.references import Candidate, consistent, recovered
+
+    m = _Rule()
+    here = np.array([[50, 2], [50, 2], [50, 2], [10, 2], [50, 2], [50, 1]], np.float32)
+    xy = np.array([[90, 1], [20, 1], [40, 1], [12, 3], [20, 1], [20, 2]], np.float32)
+    fine = SimpleNamespace(fb=np.array([5, 5, 5, 5, 15.0, 5]), ref=SimpleNamespace(desc=xy))
+    ok = consistent(xy, fine, None, m)
+    assert ok.tolist() == [True, True, True, True, False, True]    # 4: 1.5 samples forward-backward
+    prob = np.stack([1 - xy[:, 1] / 100] * 2, 1)
+    c = Candidate(np.arange(6), xy, ok, prob, fine)
+    # 0: a jump (4 samples) to where the fine stage sees less of the point; 1: a jump that
+    # looks better to both; 2: 1 sample from the track, not a jump; 3: near, at 0.97; 5: a
+    # jump that the classifier sees less of the point at (0.98 against 0.99)
+    assert recovered(c, here, m, FRAME).tolist() == [False, True, True, True, False, False]
+    prob[1, 0] = 0.96
+    assert not recovered(c, here, m, FRAME)[1]                      # below refind_threshold
+    assert consistent(xy, fine, None, _Rule(recover_cycle=2.0)).all()
+    no_fine = np.array([True, False, True, False, True, True])
+    assert consistent(xy, None, no_fine, m).tolist() == no_fine.tolist()    # the cycle check's verdict

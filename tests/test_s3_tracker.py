@@ -84,7 +84,7 @@ def held(obj, stop: tuple[type, ...]) -> tuple[int, int]:
 
 @pytest.mark.slow
 def test_long_stream_keeps_memory_flat():
-    tracker = tiny_tracker(fine_threshold=0.05)     # nearly every match fails the cycle check: lost, anchored
+    tracker = tiny_tracker(fine_threshold=0.05, recover_cycle=0.05)    # nearly every match fails: lost, anchored
     tracker.classifier = None          # the cycle check and rollback alone: keeps 1,000 frames fast
     rng = np.random.default_rng(0)
     frames = [texture(64, 80, seed=s) for s in range(4)]
@@ -499,9 +499,9 @@ def test_a_sure_look_outweighs_a_failed_cycle_check_only_in_the_reported_flag(mo
     q = np.array([[0, 60, 50], [0, 90, 70]], np.float64)
     match = Matcher.match
 
-    def inconsistent(self, *args, **kwargs):             # every cycle check fails
+    def inconsistent(self, *args, **kwargs):             # every cycle check fails, rollback's too
         m = match(self, *args, **kwargs)
-        return m._replace(ok=np.zeros_like(m.ok))
+        return m._replace(ok=np.zeros_like(m.ok), fine=m.fine._replace(fb=np.full_like(m.fine.fb, np.inf)))
 
     monkeypatch.setattr(Matcher, "match", inconsistent)
     xy_on, vis_on, on = _scheduled([0.99] * 8, frames, q)

@@ -179,3 +179,19 @@ class RedetectOptions:
         _require(self, "at least 1", "max_query_frames")
         _require(self, "positive", "consensus_tolerance", "consensus_share")
         _require(self, "in [0, 1]", "consensus_share")
+
+
+@dataclass(frozen=True)
+class RuleOptions:
+    """The rule among the reference sources' candidates (`references`): direct_tolerance
+    (fine samples: the query frame's match wins the fine stage's window while its forward-
+    backward error is within it), recover_cycle (fine samples: the largest forward-backward
+    error of a candidate from another frame, rollback's or re-detection's)."""
+
+    direct_tolerance: float = 1.0
+    recover_cycle: float = 1.0
+
+    def __post_init__(self):
+        _check_types(self)
+        _require(self, "at least 0", "direct_tolerance")
+        _require(self, "positive", "recover_cycle")

@@ -14,22 +14,23 @@ from dataclasses import dataclass, fields
 
 from s3tracker.errors import InputError
 from s3tracker.tracking.s3.groups import (CoarseOptions, FineOptions, RedetectOptions, RefineOptions,
-                                          RollbackOptions, SupportOptions, VisibilityOptions)
+                                          RollbackOptions, RuleOptions, SupportOptions, VisibilityOptions)
 
 GROUPS = {"coarse": CoarseOptions, "fine_stage": FineOptions, "polish": RefineOptions,
           "check": VisibilityOptions, "neighbours": SupportOptions, "rollback": RollbackOptions,
-          "redetection": RedetectOptions}
+          "redetection": RedetectOptions, "rule": RuleOptions}
 FLAT = {f.name: group for group, cls in GROUPS.items() for f in fields(cls)}
 """Flat keyword -> the group that holds it."""
 DEFAULTS = {f.name: f.default for cls in GROUPS.values() for f in fields(cls)}
 
 IDLE = [  # (names, when they do nothing: a test of the flat settings, why)
-    (("references", "fine_threshold", "recentre", "chain_step", "milestone_every", "antialias"),
-     lambda o: not o["fine"], "with fine off"),
+    (("references", "fine_threshold", "recentre", "chain_step", "milestone_every", "antialias",
+      "direct_tolerance", "recover_cycle"), lambda o: not o["fine"], "with fine off"),
     (("max_refine", "lk"), lambda o: not o["refine"], "with refine off"),
     (("cycle_threshold",), lambda o: o["fine"], "with the fine stage on (its forward-backward check replaces it)"),
     (("fine_threshold", "cycle_threshold", "classifier_threshold", "refind_threshold", "appearance_lag",
-      "recent_threshold", "refind_frames", "cycle_override", "override_threshold", "refind_every", "max_anchors"),
+      "recent_threshold", "refind_frames", "cycle_override", "override_threshold", "refind_every", "max_anchors",
+      "recover_cycle"),
      lambda o: not o["visibility"], "with visibility off"),
     (("support_sigma", "slip_threshold", "guess", "own_after", "motion_tau", "motion_memory"),
      lambda o: not o["support"], "with support off"),
@@ -38,7 +39,7 @@ IDLE = [  # (names, when they do nothing: a test of the flat settings, why)
     (("own_after",), lambda o: o["slip_threshold"] == 0, "with slip_threshold 0"),
     (("override_threshold",), lambda o: not o["cycle_override"], "with cycle_override off"),
     (("recent_threshold",), lambda o: o["appearance_lag"] == 0, "with appearance_lag 0"),
-    (("milestone_every",), lambda o: o["references"] == "direct", "with references 'direct'"),
+    (("milestone_every", "direct_tolerance"), lambda o: o["references"] == "direct", "with references 'direct'"),
     (("redetect_every", "consensus_tolerance", "consensus_share", "redetect_visible", "max_query_frames"),
      lambda o: not (o["fine"] and o["visibility"]), "without both the fine stage and visibility"),
     (("consensus_tolerance", "consensus_share", "redetect_visible", "max_query_frames"),
@@ -71,6 +72,7 @@ class S3Options:
     neighbours: SupportOptions
     rollback: RollbackOptions
     redetection: RedetectOptions
+    rule: RuleOptions
 
     def __init__(self, **given):
         unknown = sorted(set(given) - set(FLAT) - set(GROUPS))

@@ -17,6 +17,7 @@ from s3tracker.tracking.s3.match import Matcher
 from s3tracker.tracking.s3.options import S3Options
 from s3tracker.tracking.s3.recover.redetect import Redetection
 from s3tracker.tracking.s3.recover.rollback import Anchors
+from s3tracker.tracking.s3.references import Candidate, consistent, recovered
 from s3tracker.tracking.s3.refine import FineMatch, FineStage
 from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, carried, slipped
 from s3tracker.tracking.s3.verify import Looks, ReportedFlag, hysteresis
@@ -44,8 +45,7 @@ class S3Session(OnlineSession):
         self.own = OwnMotion(n, opt.neighbours)
         self.alike = MotionAffinity(n, opt.neighbours)
         self.anchors = Anchors(n, opt.rollback)
-        self.redetection = Redetection(opt.redetection, opt.fine_stage.chain_step, opt.check.refind_threshold) \
-            if nets.fine is not None and opt.check.visibility else None
+        self.redetection = Redetection(opt.redetection) if nets.fine is not None and opt.check.visibility else None
 
     def _read(self, frame: np.ndarray) -> Frame:
         if self.geo is None:
@@ -175,25 +175,25 @@ class S3Session(OnlineSession):
             self.fine.move(idx, keep, fine, self.t, self.geo.sample_px)
 
     def _refind(self, a: int, cur: Frame) -> None:
-        """Anchor frame a's points, matched from it directly, are found where that passes the check."""
+        """Anchor frame a's points, matched from it directly: candidates for the rule."""
         hid, xy, enc, gray = self.anchors.points(a)
         pair = LazyPair(self.nets.model, enc, cur.enc, self.timer, "rollback transformer")
         m = self.matcher.match(pair, gray, cur, xy, hid, chained=False)
-        self._found(hid, m.ok & (m.prob[:, 0] >= self.opt.check.refind_threshold), m.xy, m.prob[:, 1], m.fine)
+        self._recover(Candidate(hid, m.xy, consistent(m.xy, m.fine, m.ok, self.matcher), m.prob, m.fine), cur)
 
     def _redetect(self, q: int, cur: Frame) -> None:
         pts = np.flatnonzero(self.query_t == q)
-        r = self.redetection.run(q, cur, self.t, self.matcher, pts, self.queries[pts, 1:3].astype(np.float32),
+        c = self.redetection.run(q, cur, self.t, self.matcher, pts, self.queries[pts, 1:3].astype(np.float32),
                                  self.xy[pts], self.found[pts])
-        if r is not None:
-            self.velocity[r.idx[r.sure]] = 0.0
-            self._found(r.idx, r.sure, r.xy, r.prob, r.fine)
+        if c is not None:
+            self._recover(c, cur)
 
-    def _found(self, idx: np.ndarray, sure: np.ndarray, xy: np.ndarray, prob: np.ndarray,
-               fine: FineMatch | None) -> None:
-        """Points idx[sure] are found at xy[sure] (n, 2) px, look prob[sure]: visible, chaining from there."""
-        at = idx[sure]
+    def _recover(self, c: Candidate, cur: Frame) -> None:
+        """Points c.idx are found at their candidates where the rule takes them
+        (`references.recovered`): visible, reported at their look there, chaining from there."""
+        sure = recovered(c, self.xy[c.idx], self.matcher, cur)
+        at = c.idx[sure]
         self.anchors.release(at)
-        self.xy[at], self.prob[at] = xy[sure], prob[sure]
+        self.xy[at], self.prob[at], self.velocity[at] = c.xy[sure], c.prob[sure, 1], 0.0
         self.found[at] = self.visible[at] = self.tracked[at] = True
-        self._move_references(idx, sure, fine)
+        self._move_references(c.idx, sure, c.fine)

@@ -80,7 +80,8 @@ class S3Tracker(Tracker):
                 path = fine_checkpoint or installed_weights(DEFAULT_FINE, "fine stage",
                                                             "run without it with S3Options(fine=False)")
                 fine_net = load_fine(path, self.device)
-            self.fine = FineMatcher(fine_net, recentre=options.fine_stage.recentre)
+            self.fine = FineMatcher(fine_net, tolerance=options.rule.direct_tolerance,
+                                    recentre=options.fine_stage.recentre)
         self.classifier = None
         if options.check.visibility and backend == "onnxruntime":
             self.classifier = classifier
