@@ -14,7 +14,7 @@ from s3tracker.tracking.s3.options import DEFAULTS, FLAT, GROUPS
 
 def test_every_flat_keyword_belongs_to_exactly_one_group():
     names = [f.name for cls in GROUPS.values() for f in fields(cls)]
-    assert len(names) == len(set(names)) == len(FLAT) == 37
+    assert len(names) == len(set(names)) == len(FLAT) == 40
     assert set(S3Options().flat()) == set(FLAT) and S3Options().flat() == DEFAULTS
 
 
@@ -37,7 +37,8 @@ def test_flat_keywords_and_whole_groups_build_the_same_options():
                                        ({"guess": "sideways"}, "guess"), ({"references": 1}, "references"),
                                        ({"motion_tau": -1.0}, "motion_tau"), ({"motion_memory": 0}, "motion_memory"),
                                        ({"recent_threshold": 1.5}, "recent_threshold"),
-                                       ({"recover_cycle": 0.0}, "recover_cycle"),
+                                       ({"anchor_cycle": 0.0}, "anchor_cycle"),
+                                       ({"query_beats_track": 1}, "query_beats_track"),
                                        ({"direct_tolerance": -1.0}, "direct_tolerance"),
                                        ({"fine": 1}, "fine"), ({"no_such_option": 1}, "no_such_option"),
                                        ({"neighbours": FineOptions()}, "neighbours")])
@@ -58,8 +59,9 @@ def test_every_field_is_checked_with_a_message_naming_it(bad, word):
                                          ({"references": "direct", "milestone_every": 4}, "milestone_every"),
                                          ({"cycle_threshold": 3.0}, "cycle_threshold"),
                                          ({"max_refine": 1.0}, "max_refine"),
-                                         ({"fine": False, "recover_cycle": 2.0}, "recover_cycle"),
-                                         ({"visibility": False, "recover_cycle": 2.0}, "recover_cycle"),
+                                         ({"fine": False, "query_cycle": 2.0}, "query_cycle"),
+                                         ({"visibility": False, "anchor_beats_track": True}, "anchor_beats_track"),
+                                         ({"redetect_every": 0, "query_beats_track": False}, "query_beats_track"),
                                          ({"references": "direct", "direct_tolerance": 0.0}, "direct_tolerance"),
                                          ({"fine": False, "guess": "velocity"}, "guess"),
                                          ({"cycle_override": False, "override_threshold": 0.8}, "override_threshold")])

@@ -140,19 +140,22 @@ def test_one_rule_takes_a_candidate_from_another_frame_only_where_it_beats_the_t
     from s3tracker.tracking.s3.references import Candidate, consistent, recovered
 
     m = _Rule()
-    here = np.array([[50, 2], [50, 2], [50, 2], [10, 2], [50, 2], [50, 1]], np.float32)
-    xy = np.array([[90, 1], [20, 1], [40, 1], [12, 3], [20, 1], [20, 2]], np.float32)
+    here = np.array([[50, 2], [50, 2], [50, 2], [70, 5], [50, 2], [50, 1]], np.float32)
+    xy = np.array([[90, 1], [20, 1], [40, 1], [40, 3], [20, 1], [20, 2]], np.float32)
     fine = SimpleNamespace(fb=np.array([5, 5, 5, 5, 15.0, 5]), ref=SimpleNamespace(desc=xy))
-    ok = consistent(xy, fine, None, m)
+    ok = consistent("query", xy, fine, None, m)
     assert ok.tolist() == [True, True, True, True, False, True]    # 4: 1.5 samples forward-backward
     prob = np.stack([1 - xy[:, 1] / 100] * 2, 1)
-    c = Candidate(np.arange(6), xy, ok, prob, fine)
+    query = Candidate("query", np.arange(6), xy, ok, prob, fine)
     # 0: a jump (4 samples) to where the fine stage sees less of the point; 1: a jump that
-    # looks better to both; 2: 1 sample from the track, not a jump; 3: near, at 0.97; 5: a
-    # jump that the classifier sees less of the point at (0.98 against 0.99)
-    assert recovered(c, here, m, FRAME).tolist() == [False, True, True, True, False, False]
+    # looks better to both; 2: 1 sample from the track, which it only confirms; 3: a jump at
+    # 0.97 that looks better; 5: a jump the classifier sees less of the point at (0.98 < 0.99)
+    assert recovered(query, here, m, FRAME).tolist() == [False, True, False, True, False, False]
+    anchor = query._replace(source="anchor", ok=consistent("anchor", xy, fine, None, m))
+    assert anchor.ok.all()                                          # rollback's limit: 2 samples
+    assert recovered(anchor, here, m, FRAME).tolist() == [True, True, False, True, True, True]   # no looks test
     prob[1, 0] = 0.96
-    assert not recovered(c, here, m, FRAME)[1]                      # below refind_threshold
-    assert consistent(xy, fine, None, _Rule(recover_cycle=2.0)).all()
+    assert not recovered(query, here, m, FRAME)[1] and not recovered(anchor, here, m, FRAME)[1]   # < refind
+    assert consistent("query", xy, fine, None, _Rule(query_cycle=2.0)).all()
     no_fine = np.array([True, False, True, False, True, True])
-    assert consistent(xy, None, no_fine, m).tolist() == no_fine.tolist()    # the cycle check's verdict
+    assert consistent("anchor", xy, None, no_fine, m).tolist() == no_fine.tolist()    # the cycle check's verdict

@@ -84,7 +84,7 @@ def held(obj, stop: tuple[type, ...]) -> tuple[int, int]:
 
 @pytest.mark.slow
 def test_long_stream_keeps_memory_flat():
-    tracker = tiny_tracker(fine_threshold=0.05, recover_cycle=0.05)    # nearly every match fails: lost, anchored
+    tracker = tiny_tracker(fine_threshold=0.05, anchor_cycle=0.05)    # nearly every match fails: lost, anchored
     tracker.classifier = None          # the cycle check and rollback alone: keeps 1,000 frames fast
     rng = np.random.default_rng(0)
     frames = [texture(64, 80, seed=s) for s in range(4)]

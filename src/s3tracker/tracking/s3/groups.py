@@ -185,13 +185,18 @@ class RedetectOptions:
 class RuleOptions:
     """The rule among the reference sources' candidates (`references`): direct_tolerance
     (fine samples: the query frame's match wins the fine stage's window while its forward-
-    backward error is within it), recover_cycle (fine samples: the largest forward-backward
-    error of a candidate from another frame, rollback's or re-detection's)."""
+    backward error is within it); for each source from another frame, rollback's anchor and
+    re-detection's query frame, its largest forward-backward error (anchor_cycle,
+    query_cycle, fine samples) and whether a jump must look better than the track it
+    replaces (anchor_beats_track, query_beats_track)."""
 
     direct_tolerance: float = 1.0
-    recover_cycle: float = 1.0
+    anchor_cycle: float = 2.0
+    query_cycle: float = 1.0
+    anchor_beats_track: bool = False
+    query_beats_track: bool = True
 
     def __post_init__(self):
         _check_types(self)
         _require(self, "at least 0", "direct_tolerance")
-        _require(self, "positive", "recover_cycle")
+        _require(self, "positive", "anchor_cycle", "query_cycle")

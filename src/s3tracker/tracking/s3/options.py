@@ -25,12 +25,13 @@ DEFAULTS = {f.name: f.default for cls in GROUPS.values() for f in fields(cls)}
 
 IDLE = [  # (names, when they do nothing: a test of the flat settings, why)
     (("references", "fine_threshold", "recentre", "chain_step", "milestone_every", "antialias",
-      "direct_tolerance", "recover_cycle"), lambda o: not o["fine"], "with fine off"),
+      "direct_tolerance", "anchor_cycle", "query_cycle", "query_beats_track"), lambda o: not o["fine"],
+     "with fine off"),
     (("max_refine", "lk"), lambda o: not o["refine"], "with refine off"),
     (("cycle_threshold",), lambda o: o["fine"], "with the fine stage on (its forward-backward check replaces it)"),
     (("fine_threshold", "cycle_threshold", "classifier_threshold", "refind_threshold", "appearance_lag",
       "recent_threshold", "refind_frames", "cycle_override", "override_threshold", "refind_every", "max_anchors",
-      "recover_cycle"),
+      "anchor_cycle", "query_cycle", "anchor_beats_track", "query_beats_track"),
      lambda o: not o["visibility"], "with visibility off"),
     (("support_sigma", "slip_threshold", "guess", "own_after", "motion_tau", "motion_memory"),
      lambda o: not o["support"], "with support off"),
@@ -42,8 +43,8 @@ IDLE = [  # (names, when they do nothing: a test of the flat settings, why)
     (("milestone_every", "direct_tolerance"), lambda o: o["references"] == "direct", "with references 'direct'"),
     (("redetect_every", "consensus_tolerance", "consensus_share", "redetect_visible", "max_query_frames"),
      lambda o: not (o["fine"] and o["visibility"]), "without both the fine stage and visibility"),
-    (("consensus_tolerance", "consensus_share", "redetect_visible", "max_query_frames"),
-     lambda o: o["redetect_every"] == 0, "with redetect_every 0"),
+    (("consensus_tolerance", "consensus_share", "redetect_visible", "max_query_frames", "query_cycle",
+      "query_beats_track"), lambda o: o["redetect_every"] == 0, "with redetect_every 0"),
 ]
 
 

@@ -18,10 +18,16 @@ error of the match into its reference) and how it looks (the classifier). One ru
    the query frame's wins while its error is within `direct_tolerance` samples (a chain that
    drifts does not take over on a tie) (`model.fine.FineMatcher`).
 2. A candidate from another frame replaces the point's position where it is on the frame,
-   consistent within `recover_cycle` samples (the cycle check without the fine stage), its
-   query look reaches `refind_threshold`, and, when it stands more than `chain_step`
-   samples from the position, it looks more like the point than the position does, to the
-   fine stage's descriptors and to the classifier: a jump must beat the track it replaces.
+   consistent within its source's limit (`anchor_cycle` samples for rollback's anchor,
+   `query_cycle` for re-detection's query frame; without the fine stage, the cycle check),
+   its query look reaches `refind_threshold`, it stands more than `chain_step` samples from
+   the position (nearer, it only confirms the track, and the chain's own checks do that),
+   and, where its source asks it (`anchor_beats_track`, `query_beats_track`), it looks more
+   like the point than the position does, to the fine stage's descriptors and to the
+   classifier: a jump must beat the track it replaces.
+   Re-detection asks it (a long gap, matched through a homography: look-alikes); rollback
+   does not (a short gap from the point's last visible frame, to a point already lost; the
+   test cost the pulling clip's round trip 0.05 δavg, docs/fine_stage.md, "One rule").
 """
 
 from __future__ import annotations
@@ -36,12 +42,17 @@ from s3tracker.tracking.s3.match import Matcher
 from s3tracker.tracking.s3.refine import FineMatch
 
 
-class Candidate(NamedTuple):
-    """A source's candidates for points idx (n,): xy (n, 2) float32 px; ok (n,) bool,
-    consistent within the rule's limit; prob (n, 2) float32, `Looks.classify`'s there (1
-    without a classifier); fine, the fine stage's match (its references move on; None
-    without a fine stage)."""
+SOURCES = ("anchor", "query")
+"""The sources from another frame: rollback's anchor, re-detection's query frame."""
 
+
+class Candidate(NamedTuple):
+    """A source's ("anchor" or "query") candidates for points idx (n,): xy (n, 2) float32
+    px; ok (n,) bool, consistent within the source's limit (`consistent`); prob (n, 2)
+    float32, `Looks.classify`'s there (1 without a classifier); fine, the fine stage's
+    match (its references move on; None without a fine stage)."""
+
+    source: str
     idx: np.ndarray
     xy: np.ndarray
     ok: np.ndarray
@@ -49,30 +60,33 @@ class Candidate(NamedTuple):
     fine: FineMatch | None
 
 
-def consistent(xy: np.ndarray, fine: FineMatch | None, ok: np.ndarray | None, m: Matcher) -> np.ndarray:
-    """(n,) bool: matches at xy (n, 2) px from another frame that are on the frame and within
-    `recover_cycle` samples forward-backward (fine: the fine stage's match), or, without a
-    fine stage, that passed the cycle check (ok (n,), `Matcher.verify`'s)."""
+def consistent(source: str, xy: np.ndarray, fine: FineMatch | None, ok: np.ndarray | None, m: Matcher
+               ) -> np.ndarray:
+    """(n,) bool: matches at xy (n, 2) px from a source's frame that are on the frame and
+    within its limit forward-backward (fine: the fine stage's match), or, without a fine
+    stage, that passed the cycle check (ok (n,), `Matcher.verify`'s)."""
     if fine is None:
         return ok
-    return inside(xy, m.geo.width, m.geo.height) & (fine.fb <= m.opt.rule.recover_cycle * m.geo.sample_px)
+    limit = getattr(m.opt.rule, f"{source}_cycle") * m.geo.sample_px
+    return inside(xy, m.geo.width, m.geo.height) & (fine.fb <= limit)
 
 
 def recovered(c: Candidate, here: np.ndarray, m: Matcher, frame: Frame) -> np.ndarray:
     """(n,) bool: where candidates c replace the points' positions here (n, 2) px on `frame`
     (rule 2 of the module's docstring)."""
     opt, geo = m.opt, m.geo
-    sure = c.ok & (c.prob[:, 0] >= opt.check.refind_threshold)
-    far = np.flatnonzero(sure & (np.linalg.norm(c.xy - here, axis=1) > opt.fine_stage.chain_step * geo.sample_px))
-    if not len(far):
+    far = np.linalg.norm(c.xy - here, axis=1) > opt.fine_stage.chain_step * geo.sample_px
+    sure = c.ok & far & (c.prob[:, 0] >= opt.check.refind_threshold)
+    if not sure.any() or not getattr(opt.rule, f"{c.source}_beats_track"):
         return sure
-    idx, at = c.idx[far], here[far]
-    better = np.ones(len(far), bool)
+    which = np.flatnonzero(sure)
+    idx, at = c.idx[which], here[which]
+    better = np.ones(len(which), bool)
     if m.fine is not None and c.fine is not None:
         now = m.fine.descriptors_at(frame.full, at)
-        better &= m.fine.similarity(idx, c.fine.ref.desc[far]) > m.fine.similarity(idx, now)
+        better &= m.fine.similarity(idx, c.fine.ref.desc[which]) > m.fine.similarity(idx, now)
     if m.looks is not None:
         with m.timer("visibility"):
-            better &= c.prob[far, 0] > m.classify(idx, at, frame)[:, 0]
-    sure[far] = better
+            better &= c.prob[which, 0] > m.classify(idx, at, frame)[:, 0]
+    sure[which] = better
     return sure

@@ -179,7 +179,8 @@ class S3Session(OnlineSession):
         hid, xy, enc, gray = self.anchors.points(a)
         pair = LazyPair(self.nets.model, enc, cur.enc, self.timer, "rollback transformer")
         m = self.matcher.match(pair, gray, cur, xy, hid, chained=False)
-        self._recover(Candidate(hid, m.xy, consistent(m.xy, m.fine, m.ok, self.matcher), m.prob, m.fine), cur)
+        ok = consistent("anchor", m.xy, m.fine, m.ok, self.matcher)
+        self._recover(Candidate("anchor", hid, m.xy, ok, m.prob, m.fine), cur)
 
     def _redetect(self, q: int, cur: Frame) -> None:
         pts = np.flatnonzero(self.query_t == q)

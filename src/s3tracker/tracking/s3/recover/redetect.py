@@ -73,9 +73,9 @@ class Redetection:
         if not len(idx):
             return None
         fine = m.fine.match(idx, frame.full, carried, chained=False)
-        ok = consistent(fine.xy, fine, None, m) & (np.linalg.norm(fine.xy - carried, axis=1) <= tol)
+        ok = consistent("query", fine.xy, fine, None, m) & (np.linalg.norm(fine.xy - carried, axis=1) <= tol)
         prob = np.ones((len(idx), 2), np.float32)
         if m.looks is not None and ok.any():
             with m.timer("visibility"):
                 prob[ok] = m.classify(idx[ok], fine.xy[ok], frame)
-        return Candidate(idx, fine.xy, ok, prob, fine)
+        return Candidate("query", idx, fine.xy, ok, prob, fine)
