@@ -42,10 +42,6 @@ from s3tracker.tracking.s3.match import Matcher
 from s3tracker.tracking.s3.refine import FineMatch
 
 
-SOURCES = ("anchor", "query")
-"""The sources from another frame: rollback's anchor, re-detection's query frame."""
-
-
 class Candidate(NamedTuple):
     """A source's ("anchor" or "query") candidates for points idx (n,): xy (n, 2) float32
     px; ok (n,) bool, consistent within the source's limit (`consistent`); prob (n, 2)
@@ -82,7 +78,7 @@ def recovered(c: Candidate, here: np.ndarray, m: Matcher, frame: Frame) -> np.nd
     which = np.flatnonzero(sure)
     idx, at = c.idx[which], here[which]
     better = np.ones(len(which), bool)
-    if m.fine is not None and c.fine is not None:
+    if c.fine is not None:
         now = m.fine.descriptors_at(frame.full, at)
         better &= m.fine.similarity(idx, c.fine.ref.desc[which]) > m.fine.similarity(idx, now)
     if m.looks is not None:
