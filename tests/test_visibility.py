@@ -2,6 +2,8 @@
 
 import json
 
+import cv2
+
 import numpy as np
 import pytest
 import torch
@@ -175,3 +177,41 @@ def test_config_checks_are_modelconfigs(config, message):
     with pytest.raises(InputError, match=message):
         VisibilityConfig.from_dict(config)
     assert VisibilityConfig.from_dict(VisibilityConfig().to_dict()) == VisibilityConfig()
+
+
+def test_tracker_patches_centre_on_the_point_whatever_the_videos_aspect():
+    """The working-size image is the frame resized to the classifier's size, so a 16:9 video
+    scales x and y apart: a point's patch must be centred on its own pixel (it was read at y
+    scaled like x, up to 57 working px away on a 960x540 video)."""
+    from s3tracker.tracking.s3.groups import VisibilityOptions as Check
+    from s3tracker.tracking.s3.verify import Looks
+
+    net = VisibilityNet(VisibilityConfig(patch_size=8, image_size=(64, 80)))
+    looks = Looks(net, Check(), 1)
+    for width, height in ((240, 135), (160, 124), (80, 64)):
+        x, y = int(0.7 * width), int(0.8 * height)
+        yy, xx = np.mgrid[:height, :width]
+        blob = np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * (0.04 * width) ** 2))   # a bright blob on the point
+        frame = np.repeat((255 * blob).astype(np.uint8)[:, :, None], 3, 2)
+        small = cv2.resize(frame, (80, 64), interpolation=cv2.INTER_AREA)
+        image = torch.from_numpy(small).permute(2, 0, 1)[None].float() / 255
+        patch = looks.patches(image, np.float32([[x, y]]), (width, height))[0, 0]
+        assert np.unravel_index(int(patch.argmax()), patch.shape) == (4, 4), (width, height)
+
+
+def test_near_and_beside_negatives():
+    """`near` puts a share of the wrong samples 0.5-1.5 patches from the point; `beside`
+    shows an instrument sample's occluder beside the point in `ref`; a mix without them
+    draws the batches it drew before."""
+    bank = FrameBank([np.stack([texture(128, 160, s)] * 4) for s in (0, 1)])
+    base = make_visibility_batch(bank, 64, P, np.random.default_rng(3))
+    again = make_visibility_batch(bank, 64, P, np.random.default_rng(3), OcclusionMix(near=0.0, beside=0.0))
+    assert torch.equal(base.cur, again.cur) and torch.equal(base.ref, again.ref)
+    mix = OcclusionMix(clean=0, instrument=1, smoke=0, glare=0, border=0, wrong=1, near=1.0, beside=1.0, same_frame=1.0)
+    b = make_visibility_batch(bank, 200, P, np.random.default_rng(4), mix)
+    wrong, inst = b.kind == KINDS.index("wrong"), b.kind == KINDS.index("instrument")
+    assert (b.label[wrong] == 0).all() and wrong.any() and inst.any()
+    plain = make_visibility_batch(bank, 200, P, np.random.default_rng(4),
+                                  OcclusionMix(clean=0, instrument=1, smoke=0, glare=0, border=0, wrong=1, same_frame=1.0))
+    # the instrument's colour shows up in ref: ref differs from the plain batch's on instrument samples
+    assert (b.ref[inst] - plain.ref[inst]).abs().amax(dim=(1, 2, 3)).gt(0.05).float().mean() > 0.5

@@ -50,6 +50,11 @@ class Geometry:
         sample_px = nets.fine.step(width) if nets.fine is not None else config.stride / work_scale
         return cls(width, height, work_scale, sample_px, config.stride)
 
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) px."""
+        return self.width, self.height
+
 
 class Encoding:
     """A frame's coarse encoding (1, d, h, w), computed on first use from its working-size

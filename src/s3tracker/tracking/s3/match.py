@@ -53,7 +53,7 @@ class Matcher:
             return xy + self.flow(out, xy)
 
     def classify(self, idx: np.ndarray, xy: np.ndarray, frame: Frame) -> np.ndarray:
-        return self.looks.classify(idx, xy, frame.image, self.geo.width)
+        return self.looks.classify(idx, xy, frame.image, self.geo.size)
 
     def match(self, pair: LazyPair, gray0: np.ndarray, frame: Frame, start: np.ndarray, idx: np.ndarray,
               chained: bool = True, guess: np.ndarray | None = None) -> Match:

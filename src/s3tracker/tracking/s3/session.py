@@ -70,7 +70,7 @@ class S3Session(OnlineSession):
         if self.fine is not None:
             self.fine.join(self.prev.full, idx, self.xy[joining], len(self.queries))
         if self.looks is not None:
-            self.looks.join(self.prev.image, idx, self.xy[joining], self.t, self.geo.width)
+            self.looks.join(self.prev.image, idx, self.xy[joining], self.t, self.geo.size)
         if self.redetection is not None:
             self.redetection.join(self.t, self.prev.enc, len(idx))
 
@@ -110,7 +110,7 @@ class S3Session(OnlineSession):
         if self.prob is not None:
             self.prob[idx] = reported
         if self.looks is not None:
-            self.looks.remember(idx, new, visible, prob[:, 1], self.t, cur.image, self.geo.width)
+            self.looks.remember(idx, new, visible, prob[:, 1], self.t, cur.image, self.geo.size)
         moved = tracked & on
         self.velocity[idx[moved]] = new[moved] - old[moved]
         self.xy[idx], self.tracked[idx], self.found[idx], self.visible[idx] = new, on, found, visible

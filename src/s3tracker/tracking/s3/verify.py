@@ -41,19 +41,21 @@ class Looks:
         self.pending_t = np.zeros(n, np.int64)
 
     @torch.inference_mode()
-    def patches(self, image: torch.Tensor, xy: np.ndarray, width: int) -> torch.Tensor:
-        """(n, 3, P, P) patches around xy (n, 2) video px of a video `width` px wide, sampled
-        from its working-size image (1, 3, h, w) (as in training: area-averaged frames)."""
+    def patches(self, image: torch.Tensor, xy: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+        """(n, 3, P, P) patches around xy (n, 2) video px of a video of `size` (width, height)
+        px, sampled from its working-size image (1, 3, h, w) (as in training: area-averaged
+        frames, resized to the working size whatever the video's aspect, so x and y scale
+        apart)."""
         from s3tracker.model.visibility import extract_patches
 
-        c, w = self.classifier, image.shape[-1]
-        work = (np.asarray(xy, np.float32) + 0.5) * (w / width) - 0.5
+        c, (h, w) = self.classifier, image.shape[-2:]
+        work = (np.asarray(xy, np.float32) + 0.5) * np.float32([w / size[0], h / size[1]]) - 0.5
         return extract_patches(image, torch.from_numpy(work).to(image.device), c.patch_size,
                                scale=w / c.config.image_size[1])
 
-    def join(self, image: torch.Tensor, idx: np.ndarray, xy: np.ndarray, t: int, width: int) -> None:
+    def join(self, image: torch.Tensor, idx: np.ndarray, xy: np.ndarray, t: int, size: tuple[int, int]) -> None:
         """Points idx (m,) of n start at xy (m, 2) px on frame t: every look is this one."""
-        patches = self.patches(image, xy, width)
+        patches = self.patches(image, xy, size)
         if self.ref is None:
             self.ref = torch.zeros((len(self.pending_t),) + tuple(patches.shape[1:]), device=patches.device)
         at = torch.from_numpy(idx).to(patches.device)
@@ -64,12 +66,12 @@ class Looks:
         self.pending_t[idx] = t
 
     @torch.inference_mode()
-    def classify(self, idx: np.ndarray, xy: np.ndarray, image: torch.Tensor, width: int) -> np.ndarray:
+    def classify(self, idx: np.ndarray, xy: np.ndarray, image: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
         """(n, 2) probabilities that points idx are visible at xy (n, 2) px: [:, 0] from their
         query look (it steers recovery); [:, 1] the reported one: with `appearance_lag`, the
         larger of that and the probability from their recent look."""
         t = torch.from_numpy(idx).to(self.ref.device)
-        cur = self.patches(image, xy, width)
+        cur = self.patches(image, xy, size)
         query = self.classifier.probability(self.ref[t], cur)
         seen = torch.maximum(query, self.classifier.probability(self.recent[t], cur)) \
             if self.opt.appearance_lag and len(idx) else query
@@ -77,7 +79,7 @@ class Looks:
 
     @torch.inference_mode()
     def remember(self, idx: np.ndarray, xy: np.ndarray, visible: np.ndarray, seen: np.ndarray, t: int,
-                 image: torch.Tensor, width: int) -> None:
+                 image: torch.Tensor, size: tuple[int, int]) -> None:
         """Points idx (n,) reported visible (n,) on frame t and seen there at `recent_threshold`
         (seen (n,): the reported probability) whose pending look is at least `appearance_lag`
         frames old make it their recent look, and their patch at xy (n, 2) px the pending one:
@@ -88,7 +90,7 @@ class Looks:
         if due.any():
             at = torch.from_numpy(idx[due]).to(self.recent.device)
             self.recent[at] = self.pending[at]
-            self.pending[at] = self.patches(image, xy[due], width)
+            self.pending[at] = self.patches(image, xy[due], size)
             self.pending_t[idx[due]] = t
 
 
