@@ -13,7 +13,11 @@ the classifier tolerates tracking error, and with photometric change. Then one o
 - smoke: dense opaque white-grey noise (whole patch or a soft-edged cloud);
 - glare: a large saturated white blob (over-exposure; radius >= P/5);
 - border: the point leaving the frame (black beyond a straight edge or a circular field);
-- wrong: a hard negative, `cur` from a far location (or another frame): a lost track.
+- wrong: a hard negative, `cur` from a far location (or another frame): a lost track; a
+  share `near` of them look-alikes instead, 0.5-1.5 patches from the point on the same
+  frame (the neighbouring tissue a drifted track sits on); a share `beside` of the
+  instrument samples show the same instrument beside the point in `ref` (it was there at the
+  query frame and has slid over the point since).
 
 Occluders are drawn in patch coordinates; the label is 0 exactly when the centre pixel
 (P//2, P//2) is covered (coverage > 0.5) or outside the frame, or for a wrong match, and
@@ -46,7 +50,10 @@ class OcclusionMix:
     """Relative frequencies of the sample kinds (normalised) and the geometry of `cur`.
 
     real: share of samples drawn from real correspondences when `make_visibility_batch` has
-    them (`train.real_pairs`); same_frame: share of the others whose `cur` comes from the
+    them (`train.real_pairs`); near: share of the wrong samples taken 0.5-1.5 patches from
+    the point (look-alike tissue) rather than anywhere; beside: share of the instrument
+    samples whose `ref` shows the same occluder beside the point (it slid over it since);
+    same_frame: share of the others whose `cur` comes from the
     same frame (exact correspondence);
     max_gap: largest frame gap otherwise; jitter: std of the position error, patch px
     (clipped at 2.5 std); rotate: largest rotation, degrees; zoom: largest scale factor;
@@ -59,6 +66,8 @@ class OcclusionMix:
     border: float = 0.10
     wrong: float = 0.13
     real: float = 0.0
+    near: float = 0.0
+    beside: float = 0.0
     same_frame: float = 0.7
     max_gap: int = 2
     jitter: float = 0.8
@@ -305,6 +314,28 @@ def _composite(img: torch.Tensor, alpha: torch.Tensor, colour: torch.Tensor) -> 
     return img * (1 - alpha[:, None]) + colour * alpha[:, None]
 
 
+def beside(g: torch.Generator, alpha: torch.Tensor, colour: torch.Tensor, tries: int = 8
+           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Occluders alpha (n, P, P), colour (n, 3, P, P) moved (whole pixels, nothing wraps
+    round) to lie beside the centre, not over it: the same occluder where it stood before
+    it covered the point -> (alpha, colour, moved (n,) bool: False where no shift of up to
+    `tries` found such a place, those left unchanged)."""
+    n, size = alpha.shape[0], alpha.shape[-1]
+    c = size // 2
+    out_a, out_c, moved = alpha.clone(), colour.clone(), torch.zeros(n, dtype=torch.bool)
+    for i in range(n):
+        for _ in range(tries):
+            d = torch.randint(-size // 2, size // 2 + 1, (2,), generator=g).tolist()
+            a = torch.roll(alpha[i], d, (0, 1))
+            keep = torch.zeros_like(a)
+            keep[max(d[0], 0):size + min(d[0], 0), max(d[1], 0):size + min(d[1], 0)] = 1
+            a = a * keep
+            if a[c, c] < 0.05 and a.mean() > 0.05:
+                out_a[i], out_c[i], moved[i] = a, torch.roll(colour[i], d, (1, 2)), True
+                break
+    return out_a, out_c, moved
+
+
 def _affine(g: torch.Generator, n: int, rotate_deg: float, zoom: float) -> torch.Tensor:
     """(n, 2, 2) random rotation x anisotropic scale."""
     th = math.radians(rotate_deg) * (2 * torch.rand(n, generator=g) - 1)
@@ -384,6 +415,11 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
         mind = max(0.5 * patch * scale, 6.0 * scale)
         short = d.norm(dim=1) < mind
         d[short] = d[short] / d[short].norm(dim=1, keepdim=True).clamp(min=1e-3) * mind
+        if mix.near > 0:   # drawn only then, so that a mix without them gives the batches it gave
+            near = torch.rand(nw, generator=g) < mix.near
+            angle = 2 * math.pi * torch.rand(nw, generator=g)
+            dist = patch * scale * (0.5 + torch.rand(nw, generator=g))
+            d = torch.where(near[:, None], torch.stack([angle.cos(), angle.sin()], 1) * dist[:, None], d)
         centre[wrong] = (q[wrong] + d).clamp(torch.tensor([0.0, 0.0]), torch.tensor([w - 1.0, h - 1.0]))
     half = int(math.ceil(0.5 * patch * scale * mix.zoom * 1.1 * math.sqrt(2))) + 3
     win, corner = _windows(ref_frames, p, half)
@@ -430,6 +466,11 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
         if name == "instrument":
             a, col, shadow = instrument_layer(g, n, patch)
             cur[sel] = _composite(cur[sel] * (1 - shadow[:, None]), a, col)
+            if mix.beside > 0:   # drawn only then (see `near`)
+                s = torch.rand(n, generator=g) < mix.beside
+                ba, bc, moved = beside(g, a[s], col[s])
+                at = torch.nonzero(sel).flatten()[s][moved]
+                ref[at] = _composite(ref[at], ba[moved], bc[moved])
         elif name == "smoke":
             a, col = smoke_layer(g, n, patch, dense=True)
             cur[sel] = _composite(cur[sel], a, col)
