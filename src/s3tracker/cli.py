@@ -192,7 +192,8 @@ def cmd_train_visibility(args: argparse.Namespace) -> int:
                              patch_size=args.patch_size, size=(args.size[1], args.size[0]),
                              crop_bottom=args.crop_bottom, seed=args.seed, checkpoint_every=args.checkpoint_every,
                              val_every=args.val_every, val_clips=args.val_clips, threads=args.threads,
-                             resume=args.resume, real_pairs=args.real_pairs, init=args.init)
+                             resume=args.resume, real_pairs=args.real_pairs, near=args.near, beside=args.beside,
+                             init=args.init)
     with kept_only_if_used(args.out):
         path = train_visibility(opts)
     print(f"weights: {path}")
@@ -343,6 +344,12 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--real-pairs", type=_probability, default=0.0, metavar="SHARE",
                    help="share of samples drawn from real correspondences the packaged tracker finds, cycle-"
                         "consistent, in the --data videos (train/real_pairs.py; default 0: none)")
+    v.add_argument("--near", type=_probability, default=0.0, metavar="SHARE",
+                   help="share of the wrong-match negatives taken on the tissue 0.5-1.5 patches from the point "
+                        "(look-alikes; default 0: anywhere)")
+    v.add_argument("--beside", type=_probability, default=0.0, metavar="SHARE",
+                   help="share of the instrument negatives whose reference shows the same instrument beside the "
+                        "point (it slid over it since; default 0)")
     v.add_argument("--init", metavar="WEIGHTS", help="start from these classifier weights (fine-tuning), e.g. "
                                                      "src/s3tracker/weights/visibility.safetensors")
     v.set_defaults(func=cmd_train_visibility)

@@ -86,6 +86,8 @@ class VisibilityOptions(RunOptions):
     val_frames: int = 24
     threads: int | None = None
     real_pairs: float = 0.0                  # share of samples from real correspondences (train.real_pairs)
+    near: float = 0.0                        # share of wrong negatives beside the point (OcclusionMix.near)
+    beside: float = 0.0                      # share of instrument negatives shown beside it in ref (.beside)
     init: str | None = None                  # weights to start from (a classifier of the same shape)
 
     def check(self) -> None:
@@ -100,5 +102,6 @@ class VisibilityOptions(RunOptions):
             raise InputError("--val-frames must be at least 2")
         if self.threads is not None and self.threads < 1:
             raise InputError("--threads must be at least 1")
-        if not 0 <= self.real_pairs <= 1:
-            raise InputError("--real-pairs must be a share in [0, 1]")
+        for name in ("real_pairs", "near", "beside"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise InputError(f"--{name.replace('_', '-')} must be a share in [0, 1]")
