@@ -215,3 +215,9 @@ def test_near_and_beside_negatives():
                                   OcclusionMix(clean=0, instrument=1, smoke=0, glare=0, border=0, wrong=1, same_frame=1.0))
     # the instrument's colour shows up in ref: ref differs from the plain batch's on instrument samples
     assert (b.ref[inst] - plain.ref[inst]).abs().amax(dim=(1, 2, 3)).gt(0.05).float().mean() > 0.5
+
+
+@pytest.mark.parametrize("name", ["real_pairs", "near", "beside"])
+def test_sample_shares_must_be_shares(name, tmp_path):
+    with pytest.raises(InputError, match=f"--{name.replace('_', '-')} must be a share"):
+        VisibilityOptions(data=[str(tmp_path)], out=str(tmp_path / "run"), **{name: 1.5}).check()
