@@ -29,7 +29,7 @@ are for evaluation only: no threshold or training run may read them, and the fra
 use (`audit_frames`) are left out of any tuning on these clips.
 
 `--split tune` does the same on other frames of the same clips, `TUNE_FRACTIONS` (a
-quarter and two fifths of the way), with their own labels (`visibility_tune_labels.json`):
+quarter, two fifths and nine tenths of the way), with their own labels (`visibility_tune_labels.json`):
 the frames on which a decision may be tuned and compared. None of them is an audit frame.
 
 Scores, per clip and over all cells (labels ``?`` and moved cells excluded):

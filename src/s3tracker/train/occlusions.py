@@ -9,15 +9,15 @@ the classifier tolerates tracking error, and with photometric change. Then one o
 
 - clean: label 1 (label-preserving nuisances only);
 - instrument: a metallic or dark shaft, with a rounded tip, optional jaws, cylinder shading,
-  a highlight stripe and a soft shadow on the tissue beside it;
+  a highlight stripe and a soft shadow on the tissue beside it; a share `beside` of them
+  show the same instrument beside the point in `ref` (it was there at the query frame and
+  has slid over the point since);
 - smoke: dense opaque white-grey noise (whole patch or a soft-edged cloud);
 - glare: a large saturated white blob (over-exposure; radius >= P/5);
 - border: the point leaving the frame (black beyond a straight edge or a circular field);
 - wrong: a hard negative, `cur` from a far location (or another frame): a lost track; a
   share `near` of them look-alikes instead, 0.5-1.5 patches from the point on the same
-  frame (the neighbouring tissue a drifted track sits on); a share `beside` of the
-  instrument samples show the same instrument beside the point in `ref` (it was there at the
-  query frame and has slid over the point since).
+  frame (the neighbouring tissue a drifted track sits on).
 
 Occluders are drawn in patch coordinates; the label is 0 exactly when the centre pixel
 (P//2, P//2) is covered (coverage > 0.5) or outside the frame, or for a wrong match, and
