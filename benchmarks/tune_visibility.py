@@ -137,6 +137,16 @@ INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
     ("alike motion, tau 6", "s3", {"motion_tau": 6.0}),
     ("alike motion, tau 4, memory 4", "s3", {"motion_tau": 4.0, "motion_memory": 4}),
     ("alike motion, tau 4, memory 16", "s3", {"motion_tau": 4.0, "motion_memory": 16}),
+    ("own track", "s3", {"own_track": True}),
+    ("own track, cycle 1", "s3", {"own_track": True, "own_cycle": 1.0}),
+    ("own track, not beating the track", "s3", {"own_track": True, "own_beats_track": False}),
+    ("own track, look 0.8", "s3", {"own_track": True, "own_look": 0.8}),
+    ("own track, similarity 0.7", "s3", {"own_track": True, "own_similarity": 0.7}),
+    ("own track, similarity 0.75", "s3", {"own_track": True, "own_similarity": 0.75}),
+    ("own track, similarity 0.8", "s3", {"own_track": True, "own_similarity": 0.8}),
+    ("own track, similarity 0.8, 2 frames", "s3", {"own_track": True, "own_similarity": 0.8, "own_frames": 2}),
+    ("own track, similarity 0.8, 3 frames", "s3", {"own_track": True, "own_similarity": 0.8, "own_frames": 3}),
+    ("own track, similarity 0.8, 5 frames", "s3", {"own_track": True, "own_similarity": 0.8, "own_frames": 5}),
 ]
 SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS, "decision": DECISION_SETTINGS,
           "instruments": INSTRUMENT_SETTINGS}

@@ -14,7 +14,7 @@ from s3tracker.tracking.s3.options import DEFAULTS, FLAT, GROUPS
 
 def test_every_flat_keyword_belongs_to_exactly_one_group():
     names = [f.name for cls in GROUPS.values() for f in fields(cls)]
-    assert len(names) == len(set(names)) == len(FLAT) == 40
+    assert len(names) == len(set(names)) == len(FLAT) == 46
     assert set(S3Options().flat()) == set(FLAT) and S3Options().flat() == DEFAULTS
 
 
@@ -37,7 +37,7 @@ def test_flat_keywords_and_whole_groups_build_the_same_options():
                                        ({"guess": "sideways"}, "guess"), ({"references": 1}, "references"),
                                        ({"motion_tau": -1.0}, "motion_tau"), ({"motion_memory": 0}, "motion_memory"),
                                        ({"recent_threshold": 1.5}, "recent_threshold"),
-                                       ({"anchor_cycle": 0.0}, "anchor_cycle"),
+                                       ({"anchor_cycle": 0.0}, "anchor_cycle"), ({"own_look": 2.0}, "own_look"),
                                        ({"query_beats_track": 1}, "query_beats_track"),
                                        ({"direct_tolerance": -1.0}, "direct_tolerance"),
                                        ({"fine": 1}, "fine"), ({"no_such_option": 1}, "no_such_option"),
@@ -50,6 +50,8 @@ def test_every_field_is_checked_with_a_message_naming_it(bad, word):
 @pytest.mark.parametrize("given, idle", [({"fine": False, "chain_step": 4.0}, "chain_step"),
                                          ({"support": False, "own_after": 2}, "own_after"),
                                          ({"slip_threshold": 0.0, "own_after": 2}, "own_after"),
+                                         ({"fine": False, "own_track": False}, "own_track"),
+                                         ({"own_track": False, "own_look": 0.8}, "own_look"),
                                          ({"support": False, "motion_tau": 1.0}, "motion_tau"),
                                          ({"appearance_lag": 0, "recent_threshold": 0.8}, "recent_threshold"),
                                          ({"motion_tau": 0.0, "motion_memory": 4}, "motion_memory"),

@@ -11,7 +11,7 @@ from s3tracker.tracking.s3.frame import low_pass
 from s3tracker.tracking.s3.groups import RedetectOptions, RollbackOptions, SupportOptions, VisibilityOptions
 from s3tracker.tracking.s3.recover.redetect import REDETECT_MIN_POINTS, Redetection
 from s3tracker.tracking.s3.recover.rollback import Anchors
-from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, carried, has_support
+from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, OwnTracks, carried, has_support
 from s3tracker.tracking.s3.verify import ReportedFlag, hysteresis
 
 from conftest import texture
@@ -87,6 +87,31 @@ def test_a_point_moves_on_its_own_after_own_after_refusals_that_leave_its_neighb
     assert not own.update(idx, np.zeros((2, 2), np.float32), refused, np.zeros(2, bool), 3.0).any()  # unsure: off
     own.join(np.array([True, True]))
     assert not own.own.any() and not own.slips.any()
+
+
+def test_a_refused_match_starts_an_own_track_that_ends_where_the_track_agrees_with_it():
+    own, idx = OwnTracks(3), np.arange(3)
+    old = np.zeros((3, 2), np.float32)
+    match = np.array([[5, 0], [6, 0], [1, 0]], np.float32)
+    slip = np.array([True, True, False])
+    own.update(idx, old, match, slip, np.where(slip[:, None], 0.0, match), near=2.0, t=4)
+    assert own.on.tolist() == [True, True, False] and own.active(idx, 4).size == 0   # followed from the next frame
+    assert own.active(idx, 5).tolist() == [0, 1] and own.guess(idx[:2]).tolist() == [[10, 0], [12, 0]]
+    assert own.offset[:2].tolist() == [[5, 0], [6, 0]]                 # from the tracks they were refused for
+    streak = own.follow(idx[:2], np.array([[10, 0], [12, 0]], np.float32), kept=np.array([True, False]),
+                        sure=np.array([True, True]))
+    assert own.on.tolist() == [True, False, False] and own.velocity[0].tolist() == [5, 0] and streak.tolist() == [1, 0]
+    track = np.array([[1, 0]], np.float32)                             # the track moved 1 px, the own one 5
+    assert own.away(idx[:1], own.xy[:1], track, limit=3.0).tolist() == [True]
+    assert own.away(idx[:1], own.xy[:1], track, limit=5.0).tolist() == [False]
+    own.won(idx[:1])
+    assert not own.offset[0].any()
+    own.update(idx, match, np.array([[11, 0], [1, 0], [1, 0]], np.float32), np.zeros(3, bool),
+               np.array([[11, 0], [1, 0], [1, 0]], np.float32), near=2.0, t=5)
+    assert not own.on.any()                        # the accepted match came within 2 px of the own track
+    own.update(idx, old, match, slip, old, near=2.0, t=6)
+    own.join(np.array([True, False, False]))
+    assert own.on.tolist() == [False, True, False]
 
 
 def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():

@@ -404,7 +404,7 @@ def _tinted(frames: int = 24, width: int = 160, height: int = 128) -> np.ndarray
     return np.stack(out)
 
 
-def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_or_own_after():
+def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_own_after_or_its_own_track():
     from s3tracker.data.synthetic import instrument_points, render_clip
 
     clip = render_clip(905, 16, 320, 256, points=16)            # a validation seed with an instrument in view
@@ -416,9 +416,10 @@ def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_or_own_a
         tracks = make_tracker("s3", **options).track(clip.frames, both).tracks
         return np.linalg.norm(tracks[:, n:] - truth, axis=2).mean()
 
-    dragged = error(motion_tau=0.0)                               # by distance alone the tissue drags them
-    assert error(motion_tau=2.5) < dragged / 2
-    assert error(motion_tau=0.0, own_after=2) < min(dragged / 2, 5)
+    dragged = error(own_track=False)                              # by distance alone the tissue drags them
+    assert error(own_track=False, motion_tau=2.5) < dragged / 2
+    assert error(own_track=False, own_after=2) < min(dragged / 2, 5)
+    assert error() < min(dragged / 2, 5)                          # the default: each keeps its own track
 
 
 def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():

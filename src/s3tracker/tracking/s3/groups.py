@@ -127,7 +127,9 @@ class SupportOptions:
     match is refused as a slip before the point moves on its own; 0: never), motion_tau
     (fine samples: a neighbour whose matched moves have differed from the point's by that
     much, root-mean-square over the last `motion_memory` frames, carries it at weight
-    exp(-1/2); 0: by distance only)."""
+    exp(-1/2); 0: by distance only), own_track (a point whose match is refused as a slip
+    keeps following that match on its own, beside its supported track: a candidate for the
+    rule, `references`, source "own")."""
 
     support: bool = True
     support_sigma: float = 0.2
@@ -136,6 +138,7 @@ class SupportOptions:
     own_after: int = 0
     motion_tau: float = 0.0
     motion_memory: int = 8
+    own_track: bool = True
 
     def __post_init__(self):
         _check_types(self)
@@ -186,17 +189,29 @@ class RuleOptions:
     """The rule among the reference sources' candidates (`references`): direct_tolerance
     (fine samples: the query frame's match wins the fine stage's window while its forward-
     backward error is within it); for each source from another frame, rollback's anchor and
-    re-detection's query frame, its largest forward-backward error (anchor_cycle,
-    query_cycle, fine samples) and whether a jump must look better than the track it
-    replaces (anchor_beats_track, query_beats_track)."""
+    re-detection's query frame and the point's own track (`own_track`), its largest
+    forward-backward error (anchor_cycle, query_cycle, own_cycle, fine samples) and whether
+    a jump must look better than the track it replaces (anchor_beats_track,
+    query_beats_track, own_beats_track); for an own-track candidate, the query look
+    (own_look; the others need `refind_threshold`) and the cosine similarity of its fine
+    descriptor to the query's (own_similarity) it needs, on own_frames frames in a row."""
 
     direct_tolerance: float = 1.0
     anchor_cycle: float = 2.0
     query_cycle: float = 1.0
+    own_cycle: float = 2.0
     anchor_beats_track: bool = False
     query_beats_track: bool = True
+    own_beats_track: bool = True
+    own_look: float = 0.5
+    own_similarity: float = 0.8
+    own_frames: int = 3
 
     def __post_init__(self):
         _check_types(self)
         _require(self, "at least 0", "direct_tolerance")
-        _require(self, "positive", "anchor_cycle", "query_cycle")
+        _require(self, "positive", "anchor_cycle", "query_cycle", "own_cycle")
+        _require(self, "in [0, 1]", "own_look")
+        _require(self, "at least 1", "own_frames")
+        if not -1 <= self.own_similarity <= 1:
+            raise InputError(f"own_similarity must be in [-1, 1], got {self.own_similarity!r}")

@@ -72,7 +72,8 @@ def recovered(c: Candidate, here: np.ndarray, m: Matcher, frame: Frame) -> np.nd
     (rule 2 of the module's docstring)."""
     opt, geo = m.opt, m.geo
     far = np.linalg.norm(c.xy - here, axis=1) > opt.fine_stage.chain_step * geo.sample_px
-    sure = c.ok & far & (c.prob[:, 0] >= opt.check.refind_threshold)
+    look = opt.rule.own_look if c.source == "own" else opt.check.refind_threshold
+    sure = c.ok & far & (c.prob[:, 0] >= look)
     if not sure.any() or not getattr(opt.rule, f"{c.source}_beats_track"):
         return sure
     which = np.flatnonzero(sure)

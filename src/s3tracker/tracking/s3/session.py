@@ -19,7 +19,7 @@ from s3tracker.tracking.s3.recover.redetect import Redetection
 from s3tracker.tracking.s3.recover.rollback import Anchors
 from s3tracker.tracking.s3.references import Candidate, consistent, recovered
 from s3tracker.tracking.s3.refine import FineMatch, FineStage
-from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, carried, slipped
+from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, OwnTracks, carried, slipped
 from s3tracker.tracking.s3.verify import Looks, ReportedFlag, hysteresis
 
 
@@ -44,6 +44,10 @@ class S3Session(OnlineSession):
         self.flag = ReportedFlag(n, opt.check)
         self.own = OwnMotion(n, opt.neighbours)
         self.alike = MotionAffinity(n, opt.neighbours)
+        self.own_tracks = OwnTracks(n)
+        s = opt.neighbours
+        self.follows_own = s.own_track and s.support and s.slip_threshold > 0 and self.fine is not None and \
+            self.looks is not None
         self.anchors = Anchors(n, opt.rollback)
         self.redetection = Redetection(opt.redetection) if nets.fine is not None and opt.check.visibility else None
 
@@ -64,7 +68,7 @@ class S3Session(OnlineSession):
         idx = np.flatnonzero(joining)
         self.anchors.release(joining)
         self.found[joining] = self.tracked[joining] = True
-        for part in (self.flag, self.own, self.alike):
+        for part in (self.flag, self.own, self.alike, self.own_tracks):
             part.join(joining)
         self.velocity[joining] = 0.0
         if self.fine is not None:
@@ -81,6 +85,8 @@ class S3Session(OnlineSession):
         if self.opt.check.visibility:
             sigma = self.sigma if self.opt.neighbours.support else None
             self.anchors.lose(idx, old, self.xy[idx], was_found, found, sigma, self.t, (self.prev.enc, self.prev.gray))
+        if self.follows_own:
+            self._follow_own(cur)
         for a in self.anchors.due(self.t):
             self._refind(a, cur)
         q = self.redetection.due(self.t) if self.redetection is not None else None
@@ -143,6 +149,9 @@ class S3Session(OnlineSession):
             if s.own_after:
                 sure = ok & (prob[:, 0] >= self.opt.check.classifier_threshold)
                 slip &= ~self.own.update(idx, new - pred, slip & sure, sure, limit)
+            if self.follows_own:
+                self.own_tracks.update(idx, old, old + raw, slip, np.where(slip[:, None], pred, new),
+                                       self.opt.fine_stage.chain_step * self.geo.sample_px, self.t)
             new[slip], keep = pred[slip], on & ~slip
             if slip.any():                       # judged where it is put, not at the refused match
                 which = np.flatnonzero(slip)
@@ -174,6 +183,24 @@ class S3Session(OnlineSession):
         if fine is not None:
             self.fine.move(idx, keep, fine, self.t, self.geo.sample_px)
 
+    def _follow_own(self, cur: Frame) -> None:
+        """The own tracks followed since an earlier frame, matched on from the query look
+        around where their last moves carry them: candidates for the rule (source "own")."""
+        self.own_tracks.on[~self.tracked] = False
+        idx = self.own_tracks.active(np.flatnonzero(self.started), self.t)
+        if not len(idx):
+            return
+        pair = LazyPair(self.nets.model, self.prev.enc, cur.enc, self.timer, "transformer")
+        m = self.matcher.match(pair, self.prev.gray, cur, self.own_tracks.xy[idx].copy(), idx, chained=False,
+                               guess=self.own_tracks.guess(idx))
+        ok = consistent("own", m.xy, m.fine, m.ok, self.matcher)
+        sim = self.fine.similarity(idx, m.fine.ref.desc)
+        sure = ok & (sim >= self.opt.rule.own_similarity) & (m.prob[:, 0] >= self.opt.rule.own_look)
+        streak = self.own_tracks.follow(idx, m.xy, ok & (m.prob[:, 0] >= self.opt.check.classifier_threshold), sure)
+        limit = self.opt.neighbours.slip_threshold * self.geo.sample_px
+        ok = sure & (streak >= self.opt.rule.own_frames) & self.own_tracks.away(idx, m.xy, self.xy[idx], limit)
+        self.own_tracks.won(self._recover(Candidate("own", idx, m.xy, ok, m.prob, m.fine), cur))
+
     def _refind(self, a: int, cur: Frame) -> None:
         """Anchor frame a's points, matched from it directly: candidates for the rule."""
         hid, xy, enc, gray = self.anchors.points(a)
@@ -189,12 +216,14 @@ class S3Session(OnlineSession):
         if c is not None:
             self._recover(c, cur)
 
-    def _recover(self, c: Candidate, cur: Frame) -> None:
+    def _recover(self, c: Candidate, cur: Frame) -> np.ndarray:
         """Points c.idx are found at their candidates where the rule takes them
-        (`references.recovered`): visible, reported at their look there, chaining from there."""
+        (`references.recovered`): visible, reported at their look there, chaining from there
+        -> those points (indices)."""
         sure = recovered(c, self.xy[c.idx], self.matcher, cur)
         at = c.idx[sure]
         self.anchors.release(at)
         self.xy[at], self.prob[at], self.velocity[at] = c.xy[sure], c.prob[sure, 1], 0.0
         self.found[at] = self.visible[at] = self.tracked[at] = True
         self._move_references(c.idx, sure, c.fine)
+        return at

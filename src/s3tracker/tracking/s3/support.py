@@ -137,3 +137,69 @@ class MotionAffinity:
         a = 1.0 / self.opt.motion_memory
         block = np.ix_(idx, idx)
         self.d[block] = (1 - a) * self.d[block] + a * sq
+
+
+class OwnTracks:
+    """Each point's own track beside its supported one (`own_track`): a match refused as a
+    slip is followed on, matched from the point's query look alone around where its own last
+    move carries it, as long as it stays consistent and looks like the point; each frame it
+    is a candidate for the rule (source "own") once it has moved away from the supported
+    track since it started or last won (an instrument leaves the tissue's motion; a match on
+    a look-alike keeps its offset), so an instrument's tip that its tissue neighbours drag
+    along is taken back to its own match where that looks more like it. State per point
+    (N,): on (an own track is followed), since (the frame it started on), xy (N, 2) px and
+    velocity (N, 2) px (its position and last move), offset (N, 2) px (its offset from the
+    supported track when it started or last won)."""
+
+    def __init__(self, n: int):
+        self.on = np.zeros(n, bool)
+        self.since = np.zeros(n, np.int64)
+        self.xy = np.zeros((n, 2), np.float32)
+        self.velocity = np.zeros((n, 2), np.float32)
+        self.offset = np.zeros((n, 2), np.float32)
+        self.streak = np.zeros(n, np.int64)
+
+    def join(self, joining: np.ndarray) -> None:
+        self.on[joining] = False
+        self.streak[joining] = 0
+
+    def away(self, idx: np.ndarray, xy: np.ndarray, track: np.ndarray, limit: float) -> np.ndarray:
+        """(k,) bool: points idx's own tracks, now at xy (k, 2) px, have moved more than
+        `limit` px against their supported tracks, now at track (k, 2) px, since `offset` was
+        taken."""
+        return np.linalg.norm(xy - track - self.offset[idx], axis=1) > limit
+
+    def won(self, idx: np.ndarray) -> None:
+        """Points idx now stand on their own tracks: their offsets are zero."""
+        self.offset[idx] = 0.0
+
+    def active(self, idx: np.ndarray, t: int) -> np.ndarray:
+        """(k,) the points of idx (n,) whose own tracks, started before frame t, are followed."""
+        return idx[self.on[idx] & (self.since[idx] < t)]
+
+    def guess(self, idx: np.ndarray) -> np.ndarray:
+        """(k, 2) px: where points idx's own tracks' last moves carry them."""
+        return self.xy[idx] + self.velocity[idx]
+
+    def follow(self, idx: np.ndarray, xy: np.ndarray, kept: np.ndarray, sure: np.ndarray) -> np.ndarray:
+        """Points idx's own tracks matched to xy (k, 2) px, followed on where kept (k,) ->
+        (k,) frames in a row they have been sure (k,) so far."""
+        self.velocity[idx] = xy - self.xy[idx]
+        self.xy[idx] = xy
+        self.on[idx] = kept
+        self.streak[idx] = np.where(sure & kept, self.streak[idx] + 1, 0)
+        return self.streak[idx]
+
+    def update(self, idx: np.ndarray, old: np.ndarray, match: np.ndarray, slip: np.ndarray, track: np.ndarray,
+               near: float, t: int) -> None:
+        """Points idx (n,) moved old -> match (n, 2) px on frame t by their own matches,
+        refused where slip (n,), now at track (n, 2) px: a refused match starts an own track
+        (unless one is followed); an accepted match within `near` px of the own track ends it
+        (the two agree)."""
+        start = slip & ~self.on[idx]
+        self.streak[idx[start]] = 0
+        self.xy[idx[start]], self.velocity[idx[start]] = match[start], match[start] - old[start]
+        self.offset[idx[start]] = match[start] - track[start]
+        self.on[idx[start]], self.since[idx[start]] = True, t
+        agree = ~slip & self.on[idx] & (np.linalg.norm(self.xy[idx] - track, axis=1) <= near)
+        self.on[idx[agree]] = False
