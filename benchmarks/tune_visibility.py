@@ -25,9 +25,11 @@ before 2026-12-18 (`docs/visibility_real.md`), then its recent look (`appearance
 its way back (`refind_frames`) on either side of the default, and the look that outweighs
 a failed cycle check (`override_threshold`) at 0.8 and at 0.97 (the bar before 2026-12-19).
 `--sweep instruments` (with `--instrument-points`; seeds 904-911 are the first eight with an
-instrument in view at frame 0): keeping a point's own match against its neighbours'
-motion (`own_after`), and neighbours weighed by how alike their moves have been
-(`motion_tau`, `motion_memory`), scored on the instrument points apart.
+instrument in view at frame 0): each point's own track (`own_track`, on by default) off and
+its bars (`own_frames`, `own_similarity`, `own_look`, `own_cycle`, `own_beats_track`) on
+either side, keeping a point's own match against its neighbours' motion (`own_after`), and
+neighbours weighed by how alike their moves have been (`motion_tau`, `motion_memory`),
+scored on the instrument points apart.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
@@ -137,16 +139,16 @@ INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
     ("alike motion, tau 6", "s3", {"motion_tau": 6.0}),
     ("alike motion, tau 4, memory 4", "s3", {"motion_tau": 4.0, "motion_memory": 4}),
     ("alike motion, tau 4, memory 16", "s3", {"motion_tau": 4.0, "motion_memory": 16}),
-    ("own track", "s3", {"own_track": True}),
-    ("own track, cycle 1", "s3", {"own_track": True, "own_cycle": 1.0}),
-    ("own track, not beating the track", "s3", {"own_track": True, "own_beats_track": False}),
-    ("own track, look 0.8", "s3", {"own_track": True, "own_look": 0.8}),
-    ("own track, similarity 0.7", "s3", {"own_track": True, "own_similarity": 0.7}),
-    ("own track, similarity 0.75", "s3", {"own_track": True, "own_similarity": 0.75}),
-    ("own track, similarity 0.8", "s3", {"own_track": True, "own_similarity": 0.8}),
-    ("own track, similarity 0.8, 2 frames", "s3", {"own_track": True, "own_similarity": 0.8, "own_frames": 2}),
-    ("own track, similarity 0.8, 3 frames", "s3", {"own_track": True, "own_similarity": 0.8, "own_frames": 3}),
-    ("own track, similarity 0.8, 5 frames", "s3", {"own_track": True, "own_similarity": 0.8, "own_frames": 5}),
+    ("no own track (the defaults before 2026-12-20)", "s3", {"own_track": False}),
+    ("own track at any similarity, 1 frame", "s3", {"own_similarity": -1.0, "own_frames": 1}),
+    ("own track, 1 frame", "s3", {"own_frames": 1}),
+    ("own track, 2 frames", "s3", {"own_frames": 2}),
+    ("own track, 5 frames", "s3", {"own_frames": 5}),
+    ("own track, similarity 0.75", "s3", {"own_similarity": 0.75}),
+    ("own track, similarity 0.85", "s3", {"own_similarity": 0.85}),
+    ("own track, look 0.8", "s3", {"own_look": 0.8}),
+    ("own track, cycle 1", "s3", {"own_cycle": 1.0}),
+    ("own track, not beating the track", "s3", {"own_beats_track": False}),
 ]
 SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS, "decision": DECISION_SETTINGS,
           "instruments": INSTRUMENT_SETTINGS}
