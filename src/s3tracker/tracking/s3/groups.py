@@ -192,9 +192,10 @@ class RuleOptions:
     re-detection's query frame and the point's own track (`own_track`), its largest
     forward-backward error (anchor_cycle, query_cycle, own_cycle, fine samples) and whether
     a jump must look better than the track it replaces (anchor_beats_track,
-    query_beats_track, own_beats_track); for an own-track candidate, the query look
-    (own_look; the others need `refind_threshold`) and the cosine similarity of its fine
-    descriptor to the query's (own_similarity) it needs, on own_frames frames in a row."""
+    query_beats_track, own_beats_track); an own-track candidate needs a query look of
+    own_look (the others `refind_threshold`), after own_frames frames in a row consistent,
+    at `classifier_threshold` and at a cosine similarity of its fine descriptor to the
+    query's of own_similarity."""
 
     direct_tolerance: float = 1.0
     anchor_cycle: float = 2.0

@@ -195,10 +195,10 @@ class S3Session(OnlineSession):
                                guess=self.own_tracks.guess(idx))
         ok = consistent("own", m.xy, m.fine, m.ok, self.matcher)
         sim = self.fine.similarity(idx, m.fine.ref.desc)
-        sure = ok & (sim >= self.opt.rule.own_similarity) & (m.prob[:, 0] >= self.opt.rule.own_look)
-        streak = self.own_tracks.follow(idx, m.xy, ok & (m.prob[:, 0] >= self.opt.check.classifier_threshold), sure)
+        kept = ok & (m.prob[:, 0] >= self.opt.check.classifier_threshold)
+        streak = self.own_tracks.follow(idx, m.xy, kept, kept & (sim >= self.opt.rule.own_similarity))
         limit = self.opt.neighbours.slip_threshold * self.geo.sample_px
-        ok = sure & (streak >= self.opt.rule.own_frames) & self.own_tracks.away(idx, m.xy, self.xy[idx], limit)
+        ok = (streak >= self.opt.rule.own_frames) & self.own_tracks.away(idx, m.xy, self.xy[idx], limit)
         self.own_tracks.won(self._recover(Candidate("own", idx, m.xy, ok, m.prob, m.fine), cur))
 
     def _refind(self, a: int, cur: Frame) -> None:

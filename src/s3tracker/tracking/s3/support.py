@@ -149,7 +149,8 @@ class OwnTracks:
     along is taken back to its own match where that looks more like it. State per point
     (N,): on (an own track is followed), since (the frame it started on), xy (N, 2) px and
     velocity (N, 2) px (its position and last move), offset (N, 2) px (its offset from the
-    supported track when it started or last won)."""
+    supported track when it started or last won), streak (frames in a row it has been sure:
+    consistent, at `classifier_threshold` and `own_similarity`)."""
 
     def __init__(self, n: int):
         self.on = np.zeros(n, bool)
@@ -183,7 +184,7 @@ class OwnTracks:
 
     def follow(self, idx: np.ndarray, xy: np.ndarray, kept: np.ndarray, sure: np.ndarray) -> np.ndarray:
         """Points idx's own tracks matched to xy (k, 2) px, followed on where kept (k,) ->
-        (k,) frames in a row they have been sure (k,) so far."""
+        `streak` (k,), counting the frames in a row they have been sure (k,)."""
         self.velocity[idx] = xy - self.xy[idx]
         self.xy[idx] = xy
         self.on[idx] = kept
