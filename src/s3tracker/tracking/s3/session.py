@@ -149,10 +149,10 @@ class S3Session(OnlineSession):
             if s.own_after:
                 sure = ok & (prob[:, 0] >= self.opt.check.classifier_threshold)
                 slip &= ~self.own.update(idx, new - pred, slip & sure, sure, limit)
-            if self.follows_own:
-                self.own_tracks.update(idx, old, old + raw, slip, np.where(slip[:, None], pred, new),
-                                       self.opt.fine_stage.chain_step * self.geo.sample_px, self.t)
             new[slip], keep = pred[slip], on & ~slip
+            if self.follows_own:
+                near = self.opt.fine_stage.chain_step * self.geo.sample_px
+                self.own_tracks.update(idx, old, old + raw, slip, new, near, self.t)
             if slip.any():                       # judged where it is put, not at the refused match
                 which = np.flatnonzero(slip)
                 fine = self.fine.at(m.fine, cur.full, which, pred[which]) if m.fine is not None else None
