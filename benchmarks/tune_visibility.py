@@ -27,7 +27,7 @@ a failed cycle check (`override_threshold`) at 0.8 and at 0.97 (the bar before 2
 `--sweep instruments` (with `--instrument-points`; seeds 904-911 are the first eight with an
 instrument in view at frame 0): each point's own track (`own_track`, on by default) off and
 its bars (`own_frames`, `own_similarity`, `own_look`, `own_cycle`, `own_beats_track`) on
-either side, keeping a point's own match against its neighbours' motion (`own_after`), and
+either side, a point whose own track won not moving on its own afterwards (`own_moves`), keeping a point's own match against its neighbours' motion (`own_after`), and
 neighbours weighed by how alike their moves have been (`motion_tau`, `motion_memory`),
 scored on the instrument points apart.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
@@ -149,6 +149,7 @@ INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
     ("own track, look 0.8", "s3", {"own_look": 0.8}),
     ("own track, cycle 1", "s3", {"own_cycle": 1.0}),
     ("own track, not beating the track", "s3", {"own_beats_track": False}),
+    ("own track, not moving on its own after a win (the defaults before 2026-12-21)", "s3", {"own_moves": False}),
 ]
 SWEEPS = {"visibility": SETTINGS, "fine": FINE_SETTINGS, "support": SUPPORT_SETTINGS, "decision": DECISION_SETTINGS,
           "instruments": INSTRUMENT_SETTINGS}

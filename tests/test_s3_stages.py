@@ -89,6 +89,17 @@ def test_a_point_moves_on_its_own_after_own_after_refusals_that_leave_its_neighb
     assert not own.own.any() and not own.slips.any()
 
 
+def test_a_point_whose_own_track_won_moves_on_its_own_while_its_matches_stay_sure():
+    own = OwnMotion(3, SupportOptions())                # own_after 0: refusals alone never make it so
+    idx, off, refused = np.arange(3), np.full((3, 2), 20.0, np.float32), np.ones(3, bool)
+    for _ in range(3):
+        assert not own.update(idx, off, refused, np.ones(3, bool), limit=3.0).any()
+    own.start(np.array([0, 1]))                         # their own tracks won
+    sure = np.array([True, False, True])
+    assert own.update(idx, off, ~refused, sure, limit=3.0).tolist() == [True, False, False]
+    assert own.update(idx, off, ~refused, np.ones(3, bool), limit=3.0).tolist() == [True, False, False]
+
+
 def test_a_refused_match_starts_an_own_track_that_ends_where_the_track_agrees_with_it():
     own, idx = OwnTracks(3), np.arange(3)
     old = np.zeros((3, 2), np.float32)

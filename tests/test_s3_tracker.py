@@ -422,6 +422,21 @@ def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_own_afte
     assert error() < min(dragged / 2, 5)                          # the default: each keeps its own track
 
 
+def test_a_point_whose_own_track_won_keeps_moving_on_its_own():
+    from s3tracker.data.synthetic import instrument_points, render_clip
+
+    clip = render_clip(906, 24, 320, 256, points=16)            # its instrument moves off the tissue's motion
+    queries, truth, _ = instrument_points(clip)
+    both = np.concatenate([clip.queries, queries])
+    n = len(clip.queries)
+
+    def error(**options):
+        tracks = make_tracker("s3", **options).track(clip.frames, both).tracks
+        return np.linalg.norm(tracks[:, n:] - truth, axis=2).mean()
+
+    assert error() < 0.75 * error(own_moves=False)              # else each win is dragged back by the tissue
+
+
 def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():
     frames = _tinted()
     q = np.array([[0, x, y] for x in (40, 80, 110) for y in (40, 64, 90)], np.float64)

@@ -129,7 +129,9 @@ class SupportOptions:
     much, root-mean-square over the last `motion_memory` frames, carries it at weight
     exp(-1/2); 0: by distance only), own_track (a point whose match is refused as a slip
     keeps following that match on its own, beside its supported track: a candidate for the
-    rule, `references`, source "own")."""
+    rule, `references`, source "own"), own_moves (a point whose own track won moves on its
+    own from there, its matches kept without support or slip check, while they stay
+    consistent and at `classifier_threshold`)."""
 
     support: bool = True
     support_sigma: float = 0.2
@@ -139,6 +141,7 @@ class SupportOptions:
     motion_tau: float = 0.0
     motion_memory: int = 8
     own_track: bool = True
+    own_moves: bool = True
 
     def __post_init__(self):
         _check_types(self)

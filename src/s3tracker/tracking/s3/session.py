@@ -146,9 +146,8 @@ class S3Session(OnlineSession):
             limit = s.slip_threshold * self.geo.sample_px
             slip, pred = slipped(old, new, on & ~own, direct, self.queries[idx, 1:3].astype(np.float32),
                                  self.query_t[idx], limit, self.sigma, alike)
-            if s.own_after:
-                sure = ok & (prob[:, 0] >= self.opt.check.classifier_threshold)
-                slip &= ~self.own.update(idx, new - pred, slip & sure, sure, limit)
+            sure = ok & (prob[:, 0] >= self.opt.check.classifier_threshold)
+            slip &= ~self.own.update(idx, new - pred, slip & sure, sure, limit)
             new[slip], keep = pred[slip], on & ~slip
             if self.follows_own:
                 near = self.opt.fine_stage.chain_step * self.geo.sample_px
@@ -199,7 +198,10 @@ class S3Session(OnlineSession):
         streak = self.own_tracks.follow(idx, m.xy, kept, kept & (sim >= self.opt.rule.own_similarity))
         limit = self.opt.neighbours.slip_threshold * self.geo.sample_px
         ok = (streak >= self.opt.rule.own_frames) & self.own_tracks.away(idx, m.xy, self.xy[idx], limit)
-        self.own_tracks.won(self._recover(Candidate("own", idx, m.xy, ok, m.prob, m.fine), cur))
+        won = self._recover(Candidate("own", idx, m.xy, ok, m.prob, m.fine), cur)
+        self.own_tracks.won(won)
+        if self.opt.neighbours.own_moves:
+            self.own.start(won)
 
     def _refind(self, a: int, cur: Frame) -> None:
         """Anchor frame a's points, matched from it directly: candidates for the rule."""

@@ -3,8 +3,9 @@
 A point is carried where the weighted median of its neighbours' moves takes it (weights
 exp(-d^2 / 2 sigma^2), sigma = `support_sigma` x the frame width; a median ignores the few
 points an instrument drags along). A point whose match leaves that motion by more than
-`slip_threshold` samples has slipped (`slipped`); one refused so on `own_after` frames in a
-row while its refused matches move away from its neighbours moves on its own (`OwnMotion`).
+`slip_threshold` samples has slipped (`slipped`); one whose own track wins (`OwnTracks`), or
+one refused so on `own_after` frames in a row while its refused matches move away from its
+neighbours, moves on its own while its matches stay sure (`OwnMotion`).
 """
 
 from __future__ import annotations
@@ -73,10 +74,12 @@ def slipped(old: np.ndarray, new: np.ndarray, on: np.ndarray, direct: np.ndarray
 
 
 class OwnMotion:
-    """Which points move on their own (`own_after` M > 0): an instrument's tip, which its
-    tissue neighbours would drag along, keeps its own matches. State per point (N,): slips
-    (frames in a row a sure match was refused as a slip), slip_off (N, 2) px (the first
-    refused match's offset from the carry), own."""
+    """Which points move on their own: an instrument's tip, which its tissue neighbours would
+    drag along, keeps its own matches (no support, no slip check) while they stay sure. A
+    point starts so when its own track wins (`own_moves`, `start`) or, with `own_after` M >
+    0, after M refused sure matches in a row. State per point (N,): slips (frames in a row a
+    sure match was refused as a slip), slip_off (N, 2) px (the first refused match's offset
+    from the carry), own."""
 
     def __init__(self, n: int, opt: SupportOptions):
         self.opt = opt
@@ -88,19 +91,24 @@ class OwnMotion:
         self.slips[joining] = 0
         self.own[joining] = False
 
+    def start(self, idx: np.ndarray) -> None:
+        """Points idx move on their own from now (their own tracks won)."""
+        self.own[idx] = True
+
     def update(self, idx: np.ndarray, off: np.ndarray, refused: np.ndarray, sure: np.ndarray, limit: float
                ) -> np.ndarray:
         """Points idx (n,) whose match (sure (n,): consistent and at `classifier_threshold`)
         stands off (n, 2) px from where their neighbours carry them, refused as a slip where
-        `refused` (n,) -> (n,) bool, moving on their own: one already so, while sure; or one
-        refused on `own_after` frames in a row whose refused matches have moved more than
-        `limit` px against its neighbours since the first of them (a look-alike on the tissue
-        stays put against its neighbours; an instrument leaves them)."""
+        `refused` (n,) -> (n,) bool, moving on their own: one already so, while sure; or, with
+        `own_after`, one refused on that many frames in a row whose refused matches have moved
+        more than `limit` px against its neighbours since the first of them (a look-alike on
+        the tissue stays put against its neighbours; an instrument leaves them)."""
         first = refused & (self.slips[idx] == 0)
         self.slip_off[idx[first]] = off[first]
         self.slips[idx] = np.where(refused, self.slips[idx] + 1, 0)
         away = np.linalg.norm(off - self.slip_off[idx], axis=1) > limit
-        own = sure & (self.own[idx] | ((self.slips[idx] >= self.opt.own_after) & away))
+        after = (self.opt.own_after > 0) & (self.slips[idx] >= self.opt.own_after)
+        own = sure & (self.own[idx] | (after & away))
         self.own[idx] = own
         return own
 
