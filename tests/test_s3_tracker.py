@@ -404,18 +404,26 @@ def _tinted(frames: int = 24, width: int = 160, height: int = 128) -> np.ndarray
     return np.stack(out)
 
 
-def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_own_after_or_its_own_track():
+def _instrument_error(seed: int, frames: int):
+    """A validation clip (320x256) with an instrument in view -> error(**options): the mean
+    error px of its instrument points, tracked by `s3` with those options beside 16 tissue
+    points."""
     from s3tracker.data.synthetic import instrument_points, render_clip
 
-    clip = render_clip(905, 16, 320, 256, points=16)            # a validation seed with an instrument in view
+    clip = render_clip(seed, frames, 320, 256, points=16)
     queries, truth, _ = instrument_points(clip)
     both = np.concatenate([clip.queries, queries])
     n = len(clip.queries)
 
-    def error(**options):
+    def error(**options) -> float:
         tracks = make_tracker("s3", **options).track(clip.frames, both).tracks
         return np.linalg.norm(tracks[:, n:] - truth, axis=2).mean()
 
+    return error
+
+
+def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_own_after_or_its_own_track():
+    error = _instrument_error(905, 16)
     dragged = error(own_track=False)                              # by distance alone the tissue drags them
     assert error(own_track=False, motion_tau=2.5) < dragged / 2
     assert error(own_track=False, own_after=2) < min(dragged / 2, 5)
@@ -423,18 +431,8 @@ def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_own_afte
 
 
 def test_a_point_whose_own_track_won_keeps_moving_on_its_own():
-    from s3tracker.data.synthetic import instrument_points, render_clip
-
-    clip = render_clip(906, 24, 320, 256, points=16)            # its instrument moves off the tissue's motion
-    queries, truth, _ = instrument_points(clip)
-    both = np.concatenate([clip.queries, queries])
-    n = len(clip.queries)
-
-    def error(**options):
-        tracks = make_tracker("s3", **options).track(clip.frames, both).tracks
-        return np.linalg.norm(tracks[:, n:] - truth, axis=2).mean()
-
-    assert error() < 0.75 * error(own_moves=False)              # else each win is dragged back by the tissue
+    error = _instrument_error(906, 24)                            # its instrument moves off the tissue's motion
+    assert error() < 0.75 * error(own_moves=False)                # else each win is dragged back by the tissue
 
 
 def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():
