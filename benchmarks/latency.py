@@ -5,10 +5,13 @@
     .venv/bin/python benchmarks/latency.py --device cuda --half   # s3 under fp16 autocast on a GPU
     .venv/bin/python benchmarks/latency.py --memory               # s3 memory over 1,000 frames
     .venv/bin/python benchmarks/latency.py --size 160x128 --frames 8 --trackers lk dis --json out.json
+    .venv/bin/python benchmarks/latency.py --trackers s3 lk --s3-options own_track=false   # a setting's cost
 
 One clip (`--seed`, default 1500: an evaluation seed, never used for training) is rendered once, in
 memory, with `render_clip`, and streamed through every tracker: `--points` (32) query
-points, and for the s3 trackers and lk also a `--grid` x `--grid` (30 x 30) grid. Every
+points, and for the s3 trackers and lk also a `--grid` x `--grid` (30 x 30) grid; the s3
+trackers take `--s3-options` (as `roundtrip.py`'s: a setting that does nothing for a variant
+is left out, said on stderr; one that no variant takes ends the script, exit status 2). Every
 tracker runs in a fresh process of its own (this script re-invoked with a hidden `--one`),
 so that its peak resident memory is its own (VmHWM of /proc/self/status: getrusage's
 ru_maxrss survives fork and exec, so a child would report at least this parent's size; it
@@ -59,6 +62,8 @@ from pathlib import Path
 import numpy as np
 
 from s3tracker.cli import parse_size
+from s3tracker.errors import InputError
+from s3tracker.tracking import make_tracker, parse_options
 
 S3_FAMILY = ("s3", "s3-lk", "s3-novis", "s3-coarse")
 CLASSICAL = ("lk", "dis", "zero")
@@ -159,7 +164,6 @@ def _child_run(spec: dict) -> dict:
 
         if threads:
             torch.set_num_threads(threads)
-    from s3tracker.tracking import make_tracker
 
     cuda = uses_torch and spec["device"] == "cuda"
     sync = torch.cuda.synchronize if cuda else (lambda: None)
@@ -170,7 +174,13 @@ def _child_run(spec: dict) -> dict:
             return contextlib.nullcontext()
         return torch.autocast("cuda", dtype=getattr(torch, half))
 
-    tracker = make_tracker(name, device=spec["device"]) if uses_torch else make_tracker(name)
+    if uses_torch:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from roundtrip import build_tracker
+
+        tracker = build_tracker(name, spec["s3_options"], device=spec["device"])
+    else:
+        tracker = make_tracker(name)
     if cuda:
         torch.cuda.reset_peak_memory_stats()
     queries = np.asarray(spec["queries"], np.float64)
@@ -393,7 +403,8 @@ def header(info: dict, args) -> str:
     torch_threads = info["torch_threads"] if info["torch_threads"] is not None else "n/a (not loaded)"
     return (f"machine: CPU {info['cpu']} ({info['logical_cpus']} logical CPUs){gpu}; Python {info['python']}, "
             f"torch {info['torch']}, OpenCV {info['opencv']}; threads: torch {torch_threads}, "
-            f"OpenCV {info['cv2_threads']}; device {args.device}, s3 precision {info['precision']}")
+            f"OpenCV {info['cv2_threads']}; device {args.device}, s3 precision {info['precision']}"
+            + (f"; s3 options {' '.join(args.s3_options)}" if args.s3_options else ""))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -410,6 +421,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--half", nargs="?", const="fp16", choices=("fp16", "bf16"), default=None,
                    help="run the s3 model under torch.autocast on CUDA, fp16 (default) or bf16")
     p.add_argument("--threads", type=int, default=None, help="torch and OpenCV threads (their defaults)")
+    p.add_argument("--s3-options", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="S3Options fields for the s3 trackers, values in JSON (e.g. own_track=false)")
     p.add_argument("--json", metavar="OUT", help="also write the results as JSON")
     p.add_argument("--profile", action="store_true", help="also print where the s3 time goes")
     p.add_argument("--memory", action="store_true", help="memory over a long stream instead of the table")
@@ -426,6 +439,15 @@ def main(argv: list[str] | None = None) -> int:
         p.error("need --frames >= 2, --warmup >= 0, --points >= 1, --grid >= 0, --memory-* >= 1")
     if args.profile and (args.size[0] % 2 or args.size[1] % 2):
         p.error("--profile writes H.264, which needs an even --size")
+    try:
+        s3_options = parse_options(args.s3_options)
+        if s3_options:
+            from s3tracker.tracking.s3 import S3Options
+
+            S3Options(**s3_options)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if args.stereo:
         return stereo_report(args)
     if args.memory:
@@ -453,13 +475,15 @@ def main(argv: list[str] | None = None) -> int:
     info["precision"] = precision
     w, h = args.size
     report: dict = {"machine": info, "clip": {"seed": args.seed, "width": w, "height": h, "frames": args.frames,
-                                              "points": args.points, "grid": args.grid}, "warmup": args.warmup}
+                                              "points": args.points, "grid": args.grid}, "warmup": args.warmup,
+                    "s3_options": s3_options}
     failed = False
     with tempfile.TemporaryDirectory(prefix="s3bench_") as tmp:
         work = Path(tmp)
         frames_path, gt = prepare_clip(args, work)
         base = {"frames": str(frames_path), "device": args.device, "precision": precision,
-                "threads": args.threads, "warmup": args.warmup, "n_frames": args.frames, "video": None}
+                "threads": args.threads, "warmup": args.warmup, "n_frames": args.frames, "video": None,
+                "s3_options": s3_options}
         print(header(info, args), flush=True)
         if args.memory:
             name = args.trackers[0]
@@ -518,13 +542,12 @@ def stereo_report(args) -> int:
     """`--stereo`: per-frame cost of the disparity stages on top of s3's 2-D step."""
     from s3tracker.data.stereo import stir_calibration
     from s3tracker.data.synthetic import render_clip
-    from s3tracker.tracking import make_tracker
     from s3tracker.tracking.stereo import StereoTracker
 
     w, h = args.size
     clip = render_clip(args.seed, args.frames, w, h, points=args.points, stereo=True, crf=23 if w % 2 == 0 else None)
     rect = stir_calibration(clip.calib).rectification(w, h)
-    tracker = make_tracker("s3", device=args.device)
+    tracker = make_tracker("s3", device=args.device, **parse_options(args.s3_options))
     info = dict(machine_info(args, True), precision="fp32")
     print(header(info, args), flush=True)
     print(f"clip: seed {args.seed}, {w}x{h}, {args.frames} frames, {args.points} query points, stereo; statistics "

@@ -82,3 +82,19 @@ def test_every_sweep_row_is_a_valid_tracker_setting():
         assert len(labels) == len(set(labels)), sweep
         for _, name, options in rows:         # a typo or an idle option is refused here, not mid-sweep
             assert tune.build(name, options).name == name
+
+
+def test_latency_takes_s3_options_and_refuses_bad_ones_in_one_line(tmp_path: Path):
+    out = tmp_path / "latency.json"
+    base = [sys.executable, str(LATENCY), "--size", "160x128", "--frames", "4", "--warmup", "1", "--grid", "0",
+            "--points", "4", "--threads", "1"]
+    proc = subprocess.run(base + ["--trackers", "s3", "--s3-options", "own_track=false", "--json", str(out)],
+                          capture_output=True, text=True, timeout=HANG_S)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "s3 options own_track=false" in proc.stdout
+    report = json.loads(out.read_text())
+    assert report["s3_options"] == {"own_track": False} and not report["rows"][0]["error"]
+    for bad in ("no_such_option=1", "own_cycle=1"):          # unknown; one that does nothing with own_track off
+        proc = subprocess.run(base + ["--trackers", "lk", "--s3-options", bad, "own_track=false"],
+                              capture_output=True, text=True, timeout=HANG_S)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and proc.stderr.startswith("error: "), proc.stderr
