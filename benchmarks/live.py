@@ -23,7 +23,9 @@ and this script reads its JSONL from a pipe and notes when each line arrives
   it includes FFmpeg's H.264 parser, which hands a frame over when the next one starts
   (one frame interval, 33 ms at 30 fps);
 * s3tracker's own latency (JSONL `latency_ms`: frame out of the decoder -> result ready);
-* drop rate: frames skipped / frames up to the last one tracked.
+* drop rate: frames skipped / frames up to the last one tracked;
+* with lk among the trackers, each tracker's s3tracker median latency over lk's and its
+  result rate over lk's, from the same run (the ratios to compare across hours).
 """
 
 from __future__ import annotations
@@ -134,6 +136,17 @@ def run_one(chunks: list[bytes], args: argparse.Namespace, tracker: str) -> dict
     }
 
 
+def add_ratios(rows: list[dict]) -> None:
+    """Each row's s3tracker median latency over lk's and its result rate over lk's, lk run in
+    the same invocation (the figures to compare across hours of a shared machine); None
+    without an lk row."""
+    lk = next((r for r in rows if r["tracker"] == "lk"), None)
+    for r in rows:
+        r["latency_ratio_to_lk"] = r["s3tracker_latency_ms"]["median"] / lk["s3tracker_latency_ms"]["median"] \
+            if lk else None
+        r["rate_ratio_to_lk"] = r["result_rate_hz"] / lk["result_rate_hz"] if lk else None
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--trackers", nargs="+", default=["lk", "s3"])
@@ -152,14 +165,17 @@ def main() -> None:
     print(f"stream: {w}x{h}, {len(chunks)} frames at {args.fps:g} fps ({sum(map(len, chunks)) / 1e6:.1f} MB), "
           f"made in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     rows = [run_one(chunks, args, name) for name in args.trackers]
+    add_ratios(rows)
     print(f"\n{w}x{h} at {args.fps:g} fps for {args.seconds:g} s over TCP on 127.0.0.1, --realtime, "
           f"{args.grid}x{args.grid} grid; {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs\n")
-    print("| tracker | results/s | drop rate | end-to-end ms median | P95 | s3tracker ms median | P95 |")
-    print("|---|---|---|---|---|---|---|")
+    print("| tracker | results/s | drop rate | end-to-end ms median | P95 | s3tracker ms median | P95 "
+          "| s3tracker median × lk | results/s ÷ lk |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         e, o = r["e2e_latency_ms"], r["s3tracker_latency_ms"]
+        ratios = " | ".join("–" if r[k] is None else f"{r[k]:.2f}" for k in ("latency_ratio_to_lk", "rate_ratio_to_lk"))
         print(f"| {r['tracker']} | {r['result_rate_hz']:.1f} | {100 * r['drop_rate']:.1f} % | {e['median']:.1f} | "
-              f"{e['p95']:.1f} | {o['median']:.1f} | {o['p95']:.1f} |")
+              f"{e['p95']:.1f} | {o['median']:.1f} | {o['p95']:.1f} | {ratios} |")
     if args.json:
         args.json.write_text(json.dumps({"size": [w, h], "fps": args.fps, "seconds": args.seconds, "rows": rows},
                                         indent=2))

@@ -98,3 +98,13 @@ def test_latency_takes_s3_options_and_refuses_bad_ones_in_one_line(tmp_path: Pat
         proc = subprocess.run(base + ["--trackers", "lk", "--s3-options", bad, "own_track=false"],
                               capture_output=True, text=True, timeout=HANG_S)
         assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and proc.stderr.startswith("error: "), proc.stderr
+
+
+def test_live_ratios_are_against_lk_of_the_same_run():
+    live = load_benchmark("live")
+    s3 = {"tracker": "s3", "s3tracker_latency_ms": {"median": 200.0}, "result_rate_hz": 5.0}
+    rows = [{"tracker": "lk", "s3tracker_latency_ms": {"median": 4.0}, "result_rate_hz": 30.0}, s3]
+    live.add_ratios(rows)
+    assert s3["latency_ratio_to_lk"] == 50.0 and math.isclose(s3["rate_ratio_to_lk"], 5.0 / 30.0)
+    live.add_ratios([s3])                                          # no lk in the run: no ratio
+    assert s3["latency_ratio_to_lk"] is None and s3["rate_ratio_to_lk"] is None

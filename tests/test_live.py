@@ -572,3 +572,4 @@ def test_live_benchmark_end_to_end(tmp_path):
     assert row["frames_sent"] == 30 and row["points"] == 9 and 0 < row["results"] <= 30
     assert 0 <= row["drop_rate"] < 1 and row["e2e_latency_ms"]["median"] > 0
     assert row["e2e_latency_ms"]["p95"] >= row["e2e_latency_ms"]["median"]
+    assert row["latency_ratio_to_lk"] == 1.0 and row["rate_ratio_to_lk"] == 1.0     # lk against itself
