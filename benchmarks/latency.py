@@ -449,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.stereo:
-        return stereo_report(args)
+        return stereo_report(args, s3_options)
     if args.memory:
         args.trackers = [next((t for t in args.trackers if t in S3_FAMILY), "s3")]
     need_torch = any(t in S3_FAMILY for t in args.trackers)
@@ -538,8 +538,9 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if failed else 0
 
 
-def stereo_report(args) -> int:
-    """`--stereo`: per-frame cost of the disparity stages on top of s3's 2-D step."""
+def stereo_report(args, s3_options: dict) -> int:
+    """`--stereo`: per-frame cost of the disparity stages on top of s3's 2-D step (s3 with
+    `s3_options`, `--s3-options` parsed)."""
     from s3tracker.data.stereo import stir_calibration
     from s3tracker.data.synthetic import render_clip
     from s3tracker.tracking.stereo import StereoTracker
@@ -547,7 +548,7 @@ def stereo_report(args) -> int:
     w, h = args.size
     clip = render_clip(args.seed, args.frames, w, h, points=args.points, stereo=True, crf=23 if w % 2 == 0 else None)
     rect = stir_calibration(clip.calib).rectification(w, h)
-    tracker = make_tracker("s3", device=args.device, **parse_options(args.s3_options))
+    tracker = make_tracker("s3", device=args.device, **s3_options)
     info = dict(machine_info(args, True), precision="fp32")
     print(header(info, args), flush=True)
     print(f"clip: seed {args.seed}, {w}x{h}, {args.frames} frames, {args.points} query points, stereo; statistics "

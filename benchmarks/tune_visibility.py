@@ -27,9 +27,10 @@ a failed cycle check (`override_threshold`) at 0.8 and at 0.97 (the bar before 2
 `--sweep instruments` (with `--instrument-points`; seeds 904-911 are the first eight with an
 instrument in view at frame 0): each point's own track (`own_track`, on by default) off and
 its bars (`own_frames`, `own_similarity`, `own_look`, `own_cycle`, `own_beats_track`) on
-either side, a point whose own track won not moving on its own afterwards (`own_moves`), keeping a point's own match against its neighbours' motion (`own_after`), and
-neighbours weighed by how alike their moves have been (`motion_tau`, `motion_memory`),
-scored on the instrument points apart.
+either side, a point whose own track won not moving on its own afterwards (`own_moves`),
+keeping a point's own match against its neighbours' motion (`own_after`), and neighbours
+weighed by how alike their moves have been (`motion_tau`, `motion_memory`), scored on the
+instrument points apart.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
 which of them costs the accuracy); `--fine-checkpoint`: other fine-stage weights for the
