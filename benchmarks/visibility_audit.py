@@ -32,6 +32,16 @@ use (`audit_frames`) are left out of any tuning on these clips.
 quarter, two fifths and nine tenths of the way), with their own labels (`visibility_tune_labels.json`):
 the frames on which a decision may be tuned and compared. None of them is an audit frame.
 
+`--split roundtrip` judges the round trip of `benchmarks/roundtrip.py` at its defaults (60
+steps at most, 64 queries, warp seed 0; tracked as it tracks, without a field of view):
+every `ROUNDTRIP_EVERY`-th query at `ROUNDTRIP_FRACTIONS` of the sequence (frames
+round(f (S - 1))), labels in `visibility_roundtrip_labels.json`. The round trip's own
+"hidden all" counts every point-frame as in view, but between its ends a sequence frame
+shows the clip's real frame, where instruments cover points and the camera takes them out
+of the endoscope's circle: these cells say which points are in view, so their false hidden
+is the round trip's hidden share over the point-frames really in view. Evaluation only,
+like the audit.
+
 Scores, per clip and over all cells (labels ``?`` and moved cells excluded):
 false hidden = share of ``v`` cells called hidden; false visible = share of ``o`` cells
 called visible; OA = share of ``v`` and ``o`` cells called right (``v`` visible, ``o`` hidden);
@@ -43,6 +53,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -50,17 +61,21 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from roundtrip import CLIPS, build_tracker, read_forward_frames  # noqa: E402
+from roundtrip import CLIPS, build_tracker, load_clips, read_forward_frames  # noqa: E402
+from roundtrip import parse_args as roundtrip_defaults  # noqa: E402
 
 from s3tracker.data.fov import FieldOfView, auto_fov, grid_in_mask  # noqa: E402
 from s3tracker.errors import InputError  # noqa: E402
 from s3tracker.tracking import parse_options  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-LABELS = {"audit": HERE / "visibility_audit_labels.json", "tune": HERE / "visibility_tune_labels.json"}
+LABELS = {"audit": HERE / "visibility_audit_labels.json", "tune": HERE / "visibility_tune_labels.json",
+          "roundtrip": HERE / "visibility_roundtrip_labels.json"}
 DATA = HERE.parents[1] / "shared" / "data"
 AUDIT_FRACTIONS = (0.5, 0.75, 1.0)
 TUNE_FRACTIONS = (0.25, 0.4, 0.9)
+ROUNDTRIP_FRACTIONS = (0.1, 0.3, 0.5, 0.7, 0.9)
+ROUNDTRIP_EVERY = 4     # every 4th of the round trip's queries is judged (all 64 are tracked)
 CONTEXT = 0.08          # half the side of a cell's patch, x the frame width
 CELL_PX = 128           # a patch's side on the sheet
 MOVED_PX = 3.0          # at 640 px width: a position further than this from the judged one is not scored
@@ -90,13 +105,46 @@ def clip_queries(frame0: np.ndarray, grid: int) -> tuple[np.ndarray, FieldOfView
     return grid_in_mask(grid, fov.placement), fov
 
 
-def track_clip(frames: np.ndarray, queries: np.ndarray, fov: FieldOfView, tracker: str,
+def track_clip(frames: np.ndarray, queries: np.ndarray, fov: FieldOfView | None, tracker: str,
                s3_options: dict | None = None) -> dict:
     """Track a clip as `track --fov auto` does -> {"tracks" (T, N, 2), "visible" (T, N)}:
-    a point outside the field of view is hidden. `s3_options`: `S3Options` fields for the
-    s3 trackers."""
+    a point outside the field of view (if one is given) is hidden. `s3_options`:
+    `S3Options` fields for the s3 trackers."""
     res = build_tracker(tracker, s3_options).track(frames, queries)
-    return {"tracks": res.tracks, "visible": res.visible & fov.contains(res.tracks)}
+    return {"tracks": res.tracks, "visible": res.visible & fov.contains(res.tracks) if fov is not None else res.visible}
+
+
+@dataclass
+class JudgedClip:
+    """What a split judges on one clip: frames (T, H, W, 3) uint8 (for `roundtrip`, the
+    round trip's sequence), queries (N, 3) at t = 0, the field of view (None: none is
+    applied), the judged frames and the judged points (indices into queries)."""
+
+    name: str
+    frames: np.ndarray
+    queries: np.ndarray
+    fov: FieldOfView | None
+    judged_frames: list[int]
+    points: list[int]
+
+    def track(self, tracker: str, s3_options: dict | None = None) -> dict:
+        return track_clip(self.frames, self.queries, self.fov, tracker, s3_options)
+
+
+def judged_clip(name: str, split: str, grid: int, data: Path = DATA) -> JudgedClip:
+    """The clip's frames, queries and judged cells for `split` (the module docstring)."""
+    if split == "roundtrip":
+        if not (data / CLIPS[name][0]).is_file():
+            raise InputError(f"{data / CLIPS[name][0]}: the shared clip is missing")
+        d = roundtrip_defaults([])
+        clip = load_clips(data, [name], d.max_frames, d.seed, d.points)[0]
+        steps = len(clip.frames) - 1
+        return JudgedClip(name, clip.frames, clip.queries, None,
+                          sorted({int(round(f * steps)) for f in ROUNDTRIP_FRACTIONS} - {0}),
+                          list(range(0, len(clip.queries), ROUNDTRIP_EVERY)))
+    frames = load_clip(name, data)
+    queries, fov = clip_queries(frames[0], grid)
+    return JudgedClip(name, frames, queries, fov, audit_frames(len(frames), split), list(range(len(queries))))
 
 
 # ---- rendering -------------------------------------------------------------------------
@@ -135,11 +183,11 @@ def render(args: argparse.Namespace) -> int:
     old = _read_labels(Path(args.labels)) if args.moved_only else None
     template = {}
     for name in args.clips:
-        frames = load_clip(name, Path(args.data))
-        queries, fov = clip_queries(frames[0], args.grid)
-        res = track_clip(frames, queries, fov, args.tracker, parse_options(args.s3_options))
-        for t in audit_frames(len(frames), args.split):
-            points = list(range(len(queries)))
+        clip = judged_clip(name, args.split, args.grid, Path(args.data))
+        frames, queries = clip.frames, clip.queries
+        res = clip.track(args.tracker, parse_options(args.s3_options))
+        for t in clip.judged_frames:
+            points = clip.points
             if old is not None:
                 points = [i for i in points if _moved(old, name, t, i, res["tracks"][t, i], frames.shape[2])]
             if not points:
@@ -228,9 +276,8 @@ def score(args: argparse.Namespace) -> int:
     for tracker in args.trackers:
         rows, pooled_lab, pooled_vis = {}, [], []
         for name in args.clips:
-            frames = load_clip(name, Path(args.data))
-            queries, fov = clip_queries(frames[0], args.grid)
-            res = track_clip(frames, queries, fov, tracker, parse_options(args.s3_options))
+            clip = judged_clip(name, args.split, args.grid, Path(args.data))
+            frames, res = clip.frames, clip.track(tracker, parse_options(args.s3_options))
             lab, vis, moved = [], [], 0
             for t, points in cells.get(name, {}).items():
                 for i, cell in points.items():
@@ -276,7 +323,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         s.add_argument("--grid", type=int, default=6, help="grid side of the queries at frame 0 (default 6)")
         s.add_argument("--data", default=str(DATA), help=f"the shared clips' folder (default {DATA})")
         s.add_argument("--split", choices=list(LABELS), default="audit",
-                       help="the audit's frames (evaluation only) or the tuning frames (default audit)")
+                       help="the audit's frames, the round trip's (both evaluation only) or the tuning frames "
+                            "(default audit)")
         s.add_argument("--labels", help="the labels (default: the split's JSON beside this script)")
         s.add_argument("--s3-options", nargs="+", default=[], metavar="KEY=VALUE",
                        help="S3Options fields for the s3 trackers, values in JSON (e.g. appearance_lag=0)")

@@ -217,7 +217,29 @@ def test_near_and_beside_negatives():
     assert (b.ref[inst] - plain.ref[inst]).abs().amax(dim=(1, 2, 3)).gt(0.05).float().mean() > 0.5
 
 
-@pytest.mark.parametrize("name", ["real_pairs", "near", "beside"])
+def test_points_on_an_instrument_are_visible_samples_with_it_in_both_patches():
+    """`on`: a share of the clean samples show the same instrument over the centre of ref
+    and cur, labelled visible; a mix without them draws the batches it drew before."""
+    bank = FrameBank([np.stack([texture(128, 160, s)] * 4) for s in (0, 1)])
+    base = make_visibility_batch(bank, 64, P, np.random.default_rng(3))
+    again = make_visibility_batch(bank, 64, P, np.random.default_rng(3), OcclusionMix(on=0.0))
+    assert torch.equal(base.cur, again.cur) and torch.equal(base.ref, again.ref)
+    red = np.zeros((4, 128, 160, 3), np.uint8)
+    red[..., 0] = 200                                  # tissue with no green: a grey instrument shows
+    clean = dict(clean=1, instrument=0, smoke=0, glare=0, border=0, wrong=0)
+    c = P // 2
+
+    def grey_centre(x: torch.Tensor) -> torch.Tensor:
+        return x[:, 1, c, c] > 0.5 * x[:, 0, c, c]
+
+    on = make_visibility_batch(FrameBank([red]), 200, P, np.random.default_rng(4), OcclusionMix(**clean, on=1.0))
+    plain = make_visibility_batch(FrameBank([red]), 200, P, np.random.default_rng(4), OcclusionMix(**clean))
+    assert (on.label == 1).all() and (on.alpha == 0).all()
+    assert (grey_centre(on.ref) & grey_centre(on.cur)).float().mean() > 0.4
+    assert (grey_centre(plain.ref) & grey_centre(plain.cur)).float().mean() < 0.1
+
+
+@pytest.mark.parametrize("name", ["real_pairs", "near", "beside", "on_instrument"])
 def test_sample_shares_must_be_shares(name, tmp_path):
     with pytest.raises(InputError, match=f"--{name.replace('_', '-')} must be a share"):
         VisibilityOptions(data=[str(tmp_path)], out=str(tmp_path / "run"), **{name: 1.5}).check()

@@ -98,3 +98,24 @@ def test_a_cell_judged_at_several_positions_answers_for_the_nearest(tmp_path, ca
     judged.write_text(json.dumps({"clip": {"5": {"0": {"xy": [50.0, 10.0], "label": ""}}}}))
     assert audit.main(["merge", str(judged), "--labels", str(labels)]) == 2     # a cell left unjudged
     assert "not one of" in capsys.readouterr().err
+
+
+def test_the_round_trip_split_judges_every_fourth_query_on_the_round_trips_own_frames(shared_data):
+    clip = audit.judged_clip("surgt_left", "roundtrip", 6, shared_data)
+    steps = len(clip.frames) - 1
+    assert clip.fov is None and steps == 18                      # 10 clip frames, there and back
+    assert clip.judged_frames == [2, 5, 9, 13, 16]              # round(f * 18) for f in ROUNDTRIP_FRACTIONS
+    assert clip.points == list(range(0, len(clip.queries), audit.ROUNDTRIP_EVERY))
+    assert (clip.queries[:, 0] == 0).all()
+
+
+def test_the_committed_round_trip_labels_cover_its_cells():
+    doc = json.loads(audit.LABELS["roundtrip"].read_text())
+    assert doc["how"] and doc["tracker"] and set(doc["cells"]) == set(audit.CLIPS)
+    steps = {"endonerf_pulling": 40, "endonerf_cutting": 50, "laparoscopy_abdomen": 58, "surgt_left": 18}
+    for clip, frames in doc["cells"].items():
+        assert sorted(int(t) for t in frames) == sorted({round(f * steps[clip]) for f in audit.ROUNDTRIP_FRACTIONS})
+        for pts in frames.values():
+            assert sorted(int(i) for i in pts) == list(range(0, 64, audit.ROUNDTRIP_EVERY))
+            assert all(c["label"] in audit.LABEL_NAMES and len(c["xy"]) == 2 for c in pts.values())
+    assert doc["counts"] == audit.label_counts(doc["cells"])

@@ -193,7 +193,7 @@ def cmd_train_visibility(args: argparse.Namespace) -> int:
                              crop_bottom=args.crop_bottom, seed=args.seed, checkpoint_every=args.checkpoint_every,
                              val_every=args.val_every, val_clips=args.val_clips, threads=args.threads,
                              resume=args.resume, real_pairs=args.real_pairs, near=args.near, beside=args.beside,
-                             init=args.init)
+                             on_instrument=args.on_instrument, init=args.init)
     with kept_only_if_used(args.out):
         path = train_visibility(opts)
     print(f"weights: {path}")
@@ -350,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--beside", type=_probability, default=0.0, metavar="SHARE",
                    help="share of the instrument negatives whose reference shows the same instrument beside the "
                         "point (it slid over it since; default 0)")
+    v.add_argument("--on-instrument", type=_probability, default=0.0, metavar="SHARE",
+                   help="share of the visible samples whose point lies on an instrument (the same instrument over "
+                        "it in both patches; default 0)")
     v.add_argument("--init", metavar="WEIGHTS", help="start from these classifier weights (fine-tuning), e.g. "
                                                      "src/s3tracker/weights/visibility.safetensors")
     v.set_defaults(func=cmd_train_visibility)

@@ -19,6 +19,10 @@ the classifier tolerates tracking error, and with photometric change. Then one o
   share `near` of them look-alikes instead, 0.5-1.5 patches from the point on the same
   frame (the neighbouring tissue a drifted track sits on).
 
+A share `on` of the clean samples lie on an instrument (a user may click one): the same
+instrument over the centre in both patches, a pixel or two apart, and in half of them
+over other tissue in `cur` (the instrument carried the point away): label 1.
+
 Occluders are drawn in patch coordinates; the label is 0 exactly when the centre pixel
 (P//2, P//2) is covered (coverage > 0.5) or outside the frame, or for a wrong match, and
 1 otherwise. Geometry is biased so that about two thirds of the occluders cover the centre:
@@ -53,7 +57,8 @@ class OcclusionMix:
     them (`train.real_pairs`); near: share of the wrong samples taken 0.5-1.5 patches from
     the point (look-alike tissue) rather than anywhere; beside: share of the instrument
     samples whose `ref` shows the same occluder beside the point (it slid over it since);
-    same_frame: share of the others whose `cur` comes from the
+    on: share of the clean samples on an instrument (the same instrument over the centre
+    in both patches, label 1); same_frame: share of the others whose `cur` comes from the
     same frame (exact correspondence);
     max_gap: largest frame gap otherwise; jitter: std of the position error, patch px
     (clipped at 2.5 std); rotate: largest rotation, degrees; zoom: largest scale factor;
@@ -68,6 +73,7 @@ class OcclusionMix:
     real: float = 0.0
     near: float = 0.0
     beside: float = 0.0
+    on: float = 0.0
     same_frame: float = 0.7
     max_gap: int = 2
     jitter: float = 0.8
@@ -421,6 +427,11 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
             dist = patch * scale * (0.5 + torch.rand(nw, generator=g))
             d = torch.where(near[:, None], torch.stack([angle.cos(), angle.sin()], 1) * dist[:, None], d)
         centre[wrong] = (q[wrong] + d).clamp(torch.tensor([0.0, 0.0]), torch.tensor([w - 1.0, h - 1.0]))
+    on = torch.zeros(batch, dtype=torch.bool)
+    if mix.on > 0:   # drawn only then (see `near`)
+        on = (kind == KINDS.index("clean")) & (torch.rand(batch, generator=g) < mix.on)
+        away = on & (torch.rand(batch, generator=g) < 0.5)     # carried over other tissue
+        centre[away] = torch.rand(int(away.sum()), 2, generator=g) * torch.tensor([w - 1.0, h - 1.0])
     half = int(math.ceil(0.5 * patch * scale * mix.zoom * 1.1 * math.sqrt(2))) + 3
     win, corner = _windows(ref_frames, p, half)
     ref = pixel_grid_sample(win, p[:, None, None] - corner[:, None, None] + offs)          # (B, 3, P, P)
@@ -478,6 +489,13 @@ def make_visibility_batch(bank: FrameBank, batch: int, patch: int, rng: np.rando
             a, col = glare_layer(g, n, patch)
             cur[sel] = _composite(cur[sel], a, col)
         alpha[sel] = a
+
+    if on.any():   # the point is on the instrument: it covers the centre of both (alpha stays 0)
+        a, col, shadow = instrument_layer(g, int(on.sum()), patch, cover=1.0)
+        a = a * (a[:, patch // 2, patch // 2] > 0.5)[:, None, None]      # a near miss would not be "on"
+        ref[on] = _composite(ref[on] * (1 - shadow[:, None]), a, col)
+        d = torch.randint(-2, 3, (2,), generator=g).tolist()
+        cur[on] = _composite(cur[on] * (1 - shadow[:, None]), torch.roll(a, d, (1, 2)), torch.roll(col, d, (2, 3)))
 
     ref = photometric(g, ref, strength=0.5)
     cur = photometric(g, cur, strength=1.0)

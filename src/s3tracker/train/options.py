@@ -88,6 +88,7 @@ class VisibilityOptions(RunOptions):
     real_pairs: float = 0.0                  # share of samples from real correspondences (train.real_pairs)
     near: float = 0.0                        # share of wrong negatives beside the point (OcclusionMix.near)
     beside: float = 0.0                      # share of instrument negatives shown beside it in ref (.beside)
+    on_instrument: float = 0.0               # share of clean samples on an instrument, label 1 (.on)
     init: str | None = None                  # weights to start from (a classifier of the same shape)
 
     def check(self) -> None:
@@ -102,6 +103,6 @@ class VisibilityOptions(RunOptions):
             raise InputError("--val-frames must be at least 2")
         if self.threads is not None and self.threads < 1:
             raise InputError("--threads must be at least 1")
-        for name in ("real_pairs", "near", "beside"):
+        for name in ("real_pairs", "near", "beside", "on_instrument"):
             if not 0 <= getattr(self, name) <= 1:
                 raise InputError(f"--{name.replace('_', '-')} must be a share in [0, 1]")

@@ -158,7 +158,7 @@ def _train(opts: VisibilityOptions) -> Path:
     log = RunLog(run.out, plot_visibility_curves)
     print(f"training the visibility classifier on {bank.num_frames} frames from {len(bank.clips)} videos, "
           f"steps {start}..{opts.steps}, {torch.get_num_threads()} thread(s)")
-    mix = OcclusionMix(real=opts.real_pairs, near=opts.near, beside=opts.beside)
+    mix = OcclusionMix(real=opts.real_pairs, near=opts.near, beside=opts.beside, on=opts.on_instrument)
     pairs = mine_bank(bank, opts.progress) if opts.real_pairs else None
     options = opts.logged()
     sums = {"loss": 0.0, "correct": 0.0, "n": 0}
