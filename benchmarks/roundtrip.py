@@ -53,9 +53,12 @@ same test as "hidden at end": 0 <= x <= W-1 and 0 <= y <= H-1, no margin (the qu
 a max(4, 16u) px margin at every s, step 4, so every point is inside at every frame here).
 - "hidden all" (`hidden_all`) = (number of (s, n) with s >= 1, gt[s, n] inside the frame
   and visible[s, n] False) / (number of (s, n) with s >= 1 and gt[s, n] inside): the share
-  of point-frames after the query frame that the tracker calls hidden while the point is in
-  view (all of them are visible by construction). Per clip, and pooled by summing both
-  counts over clips (so a clip weighs by its point-frames, (S-1) N).
+  of point-frames after the query frame that the tracker calls hidden while the point is
+  inside the frame. Only the last frame is known to show every point; between the ends a
+  frame shows the clip's real frame, whose instruments cover points and whose camera takes
+  them out of the endoscope's circle, so this counts right calls too (which points are in
+  view there is judged by eye: `visibility_audit.py --split roundtrip`). Per clip, and
+  pooled by summing both counts over clips (so a clip weighs by its point-frames, (S-1) N).
 - "palindrome" (`palindrome_disagreement`) = share of the (n, s) pairs, 1 <= s < (S-1)/2
   (each mirrored pair once; the query frame s = 0 and the turn frame s = (S-1)/2 left out),
   with visible[s, n] != visible[S-1-s, n]. Frames s and S-1-s show the same clip frame
