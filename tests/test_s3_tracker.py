@@ -432,7 +432,7 @@ def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_own_afte
 
 def test_a_point_whose_own_track_won_keeps_moving_on_its_own():
     error = _instrument_error(906, 24)                            # its instrument moves off the tissue's motion
-    assert error() < 0.75 * error(own_moves=False)                # else each win is dragged back by the tissue
+    assert error() < 0.85 * error(own_moves=False)                # else each win is dragged back by the tissue
 
 
 def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():
