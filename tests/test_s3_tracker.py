@@ -391,15 +391,15 @@ def test_neighbours_carry_occluded_points_and_they_are_found_again():
     assert flags.all() and not visible.all()
 
 
-def _tinted(frames: int = 24, width: int = 160, height: int = 128) -> np.ndarray:
+def _tinted(frames: int = 24, width: int = 160, height: int = 128, blue_loss: float = 0.5) -> np.ndarray:
     """(T, H, W, 3) texture moving right 1 px a frame while its light turns slowly yellow
-    (blue down by half over the clip): a real change of look, no occluder."""
+    (blue down by `blue_loss` over the clip): a real change of look, no occluder."""
     big = texture(height + 40, width + 40 + frames + 4, seed=3)
     out = []
     for t in range(frames):
         m = np.float32([[1, 0, t], [0, 1, 0]])
         f = cv2.warpAffine(big, m, (big.shape[1], big.shape[0]))[20:20 + height, 20:20 + width].astype(np.float32)
-        f[..., 2] *= 1 - 0.5 * t / (frames - 1)
+        f[..., 2] *= 1 - blue_loss * t / (frames - 1)
         out.append(f.astype(np.uint8))
     return np.stack(out)
 
@@ -446,7 +446,7 @@ def test_a_point_whose_look_changes_slowly_stays_visible_with_its_recent_look():
 
 
 def test_the_recent_look_follows_a_point_seen_at_recent_threshold():
-    frames = _tinted()
+    frames = _tinted(blue_loss=0.9)             # a strong tint, which a look seen at 0.97 cannot keep up with
     q = np.array([[0, x, y] for x in (40, 80, 110) for y in (40, 64, 90)], np.float64)
 
     def run(bar):
