@@ -543,6 +543,7 @@ def stereo_report(args, s3_options: dict) -> int:
     `s3_options`, `--s3-options` parsed)."""
     from s3tracker.data.stereo import stir_calibration
     from s3tracker.data.synthetic import render_clip
+    from s3tracker.eval.metrics import latency_summary
     from s3tracker.tracking.stereo import StereoTracker
 
     w, h = args.size
@@ -558,9 +559,9 @@ def stereo_report(args, s3_options: dict) -> int:
     for stage in ("s3", "sgbm"):
         res = StereoTracker(tracker, rect, stage, args.device).track(zip(clip.frames, clip.right_frames),
                                                                      clip.queries)
-        step, extra = res.latency_ms[args.warmup:], res.stereo_ms[args.warmup:]
-        print(f"| s3 + {stage} | {np.median(step):.1f} | {np.percentile(step, 95):.1f} | {np.median(extra):.1f} "
-              f"| {np.percentile(extra, 95):.1f} | {np.median(extra) / np.median(step):.0%} |")
+        step, extra = (latency_summary(ms, args.warmup) for ms in (res.latency_ms, res.stereo_ms))
+        print(f"| s3 + {stage} | {step['median']:.1f} | {step['p95']:.1f} | {extra['median']:.1f} "
+              f"| {extra['p95']:.1f} | {extra['median'] / step['median']:.0%} |")
     return 0
 
 

@@ -100,6 +100,15 @@ def test_latency_takes_s3_options_and_refuses_bad_ones_in_one_line(tmp_path: Pat
         assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and proc.stderr.startswith("error: "), proc.stderr
 
 
+def test_latency_stereo_with_fewer_frames_than_the_warm_up_times_every_frame():
+    proc = subprocess.run([sys.executable, str(LATENCY), "--stereo", "--size", "160x128", "--frames", "3",
+                           "--warmup", "5", "--points", "4", "--threads", "1"],
+                          capture_output=True, text=True, timeout=HANG_S)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| s3 + ")]
+    assert len(rows) == 2 and "nan" not in " ".join(rows)
+
+
 def test_live_ratios_are_against_lk_of_the_same_run():
     live = load_benchmark("live")
     s3 = {"tracker": "s3", "s3tracker_latency_ms": {"median": 200.0}, "result_rate_hz": 5.0}
