@@ -566,11 +566,12 @@ def test_the_fine_check_at_another_position_measures_the_error_from_there():
 
 def test_a_slipped_point_is_judged_where_its_neighbours_put_it(monkeypatch):
     """A point whose match slips (here: forced 100 px off, onto open texture, and called sure
-    there) is put where its neighbours carry it, under an instrument (another texture), and
-    is judged there: hidden, not visible by the refused match's verdict (issue 25's defect)."""
+    there) is put where its neighbours carry it, under an instrument (a grey shaded shaft),
+    and is judged there: hidden, not visible by the refused match's verdict (issue 25's defect)."""
     step = 3.0
     frames = shifting(8, width=640, height=512, step=step)
-    tool = texture(80, 80, seed=9)                               # another look: an instrument over point 0
+    shade = 110 + 90 * np.sin(np.linspace(0, np.pi, 80)) ** 2    # a cylinder's shading across it
+    tool = np.repeat(np.repeat(shade[None, :, None], 80, 0), 3, 2).astype(np.uint8)      # over point 0
     for t in range(4, 8):
         x0 = int(120 + step * t - 40)
         frames[t, 80:160, x0:x0 + 80] = tool
