@@ -83,20 +83,28 @@ LABEL_NAMES = {"v": "visible", "o": "occluded", "l": "lost", "?": "cannot tell"}
 
 
 def audit_frames(num_frames: int, split: str = "audit") -> list[int]:
-    """The frames judged in a clip of num_frames: round(f (T - 1)) for f in AUDIT_FRACTIONS
-    (split "audit") or TUNE_FRACTIONS ("tune", less any audit frame); never the query frame 0."""
+    """The frames judged in a clip (or round trip, split "roundtrip") of num_frames:
+    round(f (T - 1)) for f in AUDIT_FRACTIONS (split "audit"), ROUNDTRIP_FRACTIONS, or
+    TUNE_FRACTIONS ("tune", less any audit frame); never the query frame 0."""
     def at(fractions: Sequence[float]) -> set[int]:
         return {int(round(f * (num_frames - 1))) for f in fractions} - {0}
 
-    return sorted(at(AUDIT_FRACTIONS) if split == "audit" else at(TUNE_FRACTIONS) - at(AUDIT_FRACTIONS))
+    if split == "tune":
+        return sorted(at(TUNE_FRACTIONS) - at(AUDIT_FRACTIONS))
+    return sorted(at(ROUNDTRIP_FRACTIONS if split == "roundtrip" else AUDIT_FRACTIONS))
+
+
+def _shared_clip(name: str, data: Path) -> Path:
+    """The shared clip's file; `InputError` if it is missing."""
+    path = data / CLIPS[name][0]
+    if not path.is_file():
+        raise InputError(f"{path}: the shared clip is missing")
+    return path
 
 
 def load_clip(name: str, data: Path = DATA) -> np.ndarray:
     """Every frame of a shared clip, cropped as the round trip crops it -> (T, H, W, 3) uint8."""
-    rel, crop = CLIPS[name]
-    if not (data / rel).is_file():
-        raise InputError(f"{data / rel}: the shared clip is missing")
-    return read_forward_frames(data / rel, crop, 0)[0]
+    return read_forward_frames(_shared_clip(name, data), CLIPS[name][1], 0)[0]
 
 
 def clip_queries(frame0: np.ndarray, grid: int) -> tuple[np.ndarray, FieldOfView]:
@@ -134,13 +142,10 @@ class JudgedClip:
 def judged_clip(name: str, split: str, grid: int, data: Path = DATA) -> JudgedClip:
     """The clip's frames, queries and judged cells for `split` (the module docstring)."""
     if split == "roundtrip":
-        if not (data / CLIPS[name][0]).is_file():
-            raise InputError(f"{data / CLIPS[name][0]}: the shared clip is missing")
+        _shared_clip(name, data)
         d = roundtrip_defaults([])
         clip = load_clips(data, [name], d.max_frames, d.seed, d.points)[0]
-        steps = len(clip.frames) - 1
-        return JudgedClip(name, clip.frames, clip.queries, None,
-                          sorted({int(round(f * steps)) for f in ROUNDTRIP_FRACTIONS} - {0}),
+        return JudgedClip(name, clip.frames, clip.queries, None, audit_frames(len(clip.frames), split),
                           list(range(0, len(clip.queries), ROUNDTRIP_EVERY)))
     frames = load_clip(name, data)
     queries, fov = clip_queries(frames[0], grid)
