@@ -83,8 +83,8 @@ def test_local_cycle_loss_rewards_the_true_walk():
 def test_views_and_targets_agree():
     """tau is where each node of the forward view lies in the backward view."""
     img = torch.from_numpy(texture(200, 240, seed=3)).permute(2, 0, 1)[None].float() / 255
-    vf_t, _, vb_t, tau = local_views(img.expand(2, -1, -1, -1), img.expand(2, -1, -1, -1), 48,
-                                     torch.Generator().manual_seed(0))
+    vf_t, _, vb_t, tau, _ = local_views(img.expand(2, -1, -1, -1), img.expand(2, -1, -1, -1), 48,
+                                        torch.Generator().manual_seed(0))
     norm = torch.stack([(2 * tau[:, 0] + 1) / 48 - 1, (2 * tau[:, 1] + 1) / 48 - 1], -1)
     back = F.grid_sample(vb_t, norm, align_corners=False)
     valid = valid_nodes(tau, 3)
@@ -112,6 +112,24 @@ def test_fine_batch_pastes_highlights_into_the_return_views_only():
     assert torch.equal(plain[0], lit[0]) and torch.equal(plain[3], lit[3])       # vf_t and tau untouched
     assert (lit[1] >= plain[1]).all() and (lit[2] >= plain[2]).all()
     assert not torch.equal(lit[1], plain[1]) and not torch.equal(lit[2], plain[2])
+
+
+def test_fine_batch_pastes_an_instrument_that_lies_on_frame_t_and_moves_on_its_own():
+    """The instrument is where label warping says in vb_t (frame t twice) and elsewhere in vf_k."""
+    img = torch.from_numpy(texture(200, 240, seed=3)).permute(2, 0, 1)[None].float().expand(8, -1, -1, -1) / 255
+    plain = fine_batch(img, img, 48, 3, np.random.default_rng(0))
+    with_ = fine_batch(img, img, 48, 3, np.random.default_rng(0), instruments=1.0)
+    assert torch.equal(plain[3], with_[3])                                       # targets untouched
+    vf_t, vf_k, vb_t, tau, valid = with_
+    assert (plain[4] >= valid).all() and not torch.equal(plain[4], valid)   # tissue nodes it covers in vf_k left out
+    changed = (vf_t - plain[0]).abs().mean(1) > 0.1                 # the instrument's pixels in vf_t
+    assert 0.02 < float(changed.float().mean()) < 0.9
+    norm = torch.stack([(2 * tau[:, 0] + 1) / 48 - 1, (2 * tau[:, 1] + 1) / 48 - 1], -1)
+    home = F.grid_sample(vb_t, norm, align_corners=False)
+    on = changed & valid
+    err_home = (home - vf_t).abs().mean(1)[on].mean()
+    err_k = (vf_k - vf_t).abs().mean(1)[on].mean()                  # vf_k: the same frame here, moved instrument
+    assert err_home < 0.1 and err_k > 2 * err_home
 
 
 @pytest.mark.skipif(not _packaged(DEFAULT_FINE).is_file(), reason="no packaged fine checkpoint")

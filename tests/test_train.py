@@ -74,7 +74,8 @@ def test_ddp_two_cpu_processes(moving_video, tmp_path):
                                                   ("lr", float("nan"), "--lr must be a positive finite"),
                                                   ("weight_decay", -1.0, "--weight-decay"),
                                                   ("val_clips", 101, r"the validation seeds 900-999"),
-                                                  ("highlights", 0.5, "--highlights applies to --stage fine")])
+                                                  ("highlights", 0.5, "--highlights applies to --stage fine"),
+                                                  ("instruments", 0.5, "--instruments applies to --stage fine")])
 def test_options_are_checked_before_anything_is_written(tmp_path, name, value, message):
     with pytest.raises(InputError, match=message):
         train(TrainOptions(data=[], out=str(tmp_path / "run"), device="cpu", **{name: value}))

@@ -173,7 +173,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         w, h = args.size
         size = (h, w)
     opts = TrainOptions(data=args.data, out=args.out, config=args.config, stage=args.stage, view=args.view,
-                        highlights=args.highlights, init=args.init, steps=args.steps,
+                        highlights=args.highlights, instruments=args.instruments, init=args.init, steps=args.steps,
                         batch_size=args.batch_size, size=size, gap=args.gap, lr=args.lr, seed=args.seed,
                         checkpoint_every=args.checkpoint_every, val_every=args.val_every, val_clips=args.val_clips,
                         crop_bottom=args.crop_bottom, resume=args.resume, device=args.device or "auto",
@@ -306,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--view", type=_count(40), default=64, help="fine stage: side of the training views, samples")
     r.add_argument("--highlights", type=_probability, default=0.0,
                    help="fine stage: probability that each view a cycle returns through gets specular highlights of its own")
+    r.add_argument("--instruments", type=_probability, default=0.0,
+                   help="fine stage: probability that a cycle's views show a synthetic instrument that moves on its own")
     r.add_argument("--init", metavar="WEIGHTS", help="start from these weights (model.safetensors or a checkpoint of "
                                                      "the same stage): fine-tuning; ignored with --resume")
     r.add_argument("--steps", type=_count(1), default=2000, help="optimiser steps in all")

@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from s3tracker.model.fine import MARGIN, FineNet
-from s3tracker.train.occlusions import add_highlights
+from s3tracker.train.occlusions import add_highlights, instrument_layer
 from s3tracker.train.views import photometric
 
 
@@ -142,7 +142,8 @@ def local_views(img_t: torch.Tensor, img_k: torch.Tensor, size: int, g: torch.Ge
                 scale: tuple[float, float] = (0.7, 1.4), max_rotation_deg: float = 15.0,
                 max_shift: float = 4.0, rel_scale: float = 0.06, rel_rotation_deg: float = 6.0):
     """Frames (B, 3, H, W) in [0, 1] -> (vf_t, vf_k, vb_t (B, 3, S, S), tau (B, 2, S, S) x/y
-    samples of each vf node's content in vb_t). T_f: a random crop scaled by `scale` (px per
+    samples of each vf node's content in vb_t, back (B, S, S, 2) x/y samples of each vb_t
+    sample's content in the vf views). T_f: a random crop scaled by `scale` (px per
     sample), rotated by up to `max_rotation_deg`, kept inside the frame; T_b: T_f shifted by
     up to `max_shift` samples, scaled by 1 +- rel_scale, rotated by up to rel_rotation_deg."""
     b, _, h, w = img_t.shape
@@ -162,7 +163,47 @@ def local_views(img_t: torch.Tensor, img_k: torch.Tensor, size: int, g: torch.Ge
     # tau: the b-view sample coordinates (origin at sample 0) of each f sample's pixel
     rel = (grid_f.reshape(b, -1, 2) - centre_b[:, None]) @ torch.linalg.inv(lin_b).transpose(1, 2)
     tau = (rel + size // 2).reshape(b, size, size, 2).permute(0, 3, 1, 2)
-    return sample_view(img_t, grid_f), sample_view(img_k, grid_f), sample_view(img_t, grid_b), tau
+    back = (grid_b.reshape(b, -1, 2) - centre_f[:, None]) @ torch.linalg.inv(lin_f).transpose(1, 2)
+    back = (back + size // 2).reshape(b, size, size, 2)
+    return sample_view(img_t, grid_f), sample_view(img_k, grid_f), sample_view(img_t, grid_b), tau, back
+
+
+def _moved(size: int, g: torch.Generator, n: int, shift: float, rotation_deg: float) -> torch.Tensor:
+    """(n, S, S, 2) x/y samples: where each sample of a view shows a layer moved rigidly by up
+    to `shift` samples and `rotation_deg` degrees about the view's centre."""
+    r = torch.arange(size, dtype=torch.float32) - size // 2
+    gy, gx = torch.meshgrid(r, r, indexing="ij")
+    u = torch.stack([gx, gy], -1).reshape(-1, 2)
+    d = shift * (2 * torch.rand(n, 1, 2, generator=g) - 1)
+    rot = _rotation(math.radians(rotation_deg) * (2 * torch.rand(n, generator=g) - 1))
+    return ((u[None] - d) @ rot + size // 2).reshape(n, size, size, 2)     # rot^T applied: the inverse
+
+
+def paste_instruments(vf_t: torch.Tensor, vf_k: torch.Tensor, vb_t: torch.Tensor, back: torch.Tensor,
+                      g: torch.Generator, p: float, shift: float = 4.0, rotation_deg: float = 6.0,
+                      widest: float = 0.3) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A synthetic instrument (`instrument_layer`: shaft, tip, jaws, shading, shadow) over each
+    view triple with probability p -> (vf_t, vf_k, vb_t, seen (B, S, S) bool). It lies on
+    frame t (vf_t, and vb_t through `back`) and has moved on its own in frame t+k (vf_k: up
+    to `shift` samples and `rotation_deg` degrees against the frame), so a node on it comes
+    home only by following the instrument, not the tissue under it: points on instruments
+    move on their own. Shafts are at most `widest` x S half-wide, so that the view shows
+    tissue beside them. `seen`: False for the tissue nodes of vf_t that the moved instrument
+    covers in vf_k (no way through it, so no target)."""
+    b, _, s, _ = vf_t.shape
+    alpha, colour, shadow = instrument_layer(g, b, s, widest=widest)
+    layer = torch.cat([alpha[:, None], shadow[:, None], colour], 1)             # (B, 5, S, S)
+    on = (torch.rand(b, 1, 1, generator=g) < p).float()
+    moved = _moved(s, g, b, shift, rotation_deg)
+    strength = 0.7 + 0.3 * torch.rand(b, 1, 1, generator=g)                   # the shadow's depth
+    out, cover = [], []
+    for view, at in ((vf_t, None), (vf_k, moved), (vb_t, back)):
+        lay = layer if at is None else sample_view(layer, at)
+        a, sh, col = lay[:, 0] * on, lay[:, 1] * on * strength, lay[:, 2:]
+        tissue = view * (1 - sh[:, None])
+        out.append(tissue * (1 - a[:, None]) + col * a[:, None])
+        cover.append(a > 0.5)
+    return out[0], out[1], out[2], cover[0] | ~cover[1]
 
 
 def valid_nodes(tau: torch.Tensor, radius: int) -> torch.Tensor:
@@ -195,13 +236,18 @@ class LocalCycleObjective(nn.Module):
 
 
 def fine_batch(img_t: torch.Tensor, img_k: torch.Tensor, size: int, radius: int, rng: np.random.Generator,
-               highlights: float = 0.0):
+               highlights: float = 0.0, instruments: float = 0.0):
     """A step's views and targets from a frame-pair batch, drawn from `rng` only.
     `highlights`: the probability that each of vf_k and vb_t gets specular highlights of its
-    own (`add_highlights`)."""
+    own (`add_highlights`); `instruments`: that a view triple gets an instrument that moves
+    on its own (`paste_instruments`). Either at 0 draws nothing: the batch is as without it."""
     g = torch.Generator().manual_seed(int(rng.integers(2**62)))
-    vf_t, vf_k, vb_t, tau = local_views(img_t, img_k, size, g)
+    vf_t, vf_k, vb_t, tau, back = local_views(img_t, img_k, size, g)
+    valid = valid_nodes(tau, radius)
+    if instruments > 0:
+        vf_t, vf_k, vb_t, seen = paste_instruments(vf_t, vf_k, vb_t, back, g, instruments)
+        valid &= seen
     vf_t, vf_k, vb_t = (photometric(v, g) for v in (vf_t, vf_k, vb_t))
     if highlights > 0:
         vf_k, vb_t = add_highlights(vf_k, g, highlights), add_highlights(vb_t, g, highlights)
-    return vf_t, vf_k, vb_t, tau, valid_nodes(tau, radius)
+    return vf_t, vf_k, vb_t, tau, valid

@@ -137,16 +137,17 @@ def _capsule(a: torch.Tensor, b: torch.Tensor, r: torch.Tensor, end: torch.Tenso
     return torch.maximum(body, cap)
 
 
-def instrument_layer(g: torch.Generator, n: int, size: int, cover: float = 0.65
+def instrument_layer(g: torch.Generator, n: int, size: int, cover: float = 0.65, widest: float = 1.1
                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """n instrument occluders in patch coordinates -> alpha (n, P, P) in [0, 1], colour
     (n, 3, P, P) in [0, 1], shadow (n, P, P) in [0, 1] (a multiplicative darkening of the
     tissue beside the shaft, to apply before compositing). About `cover` of them have an
-    axis passing near the centre; the true coverage decides the label."""
+    axis passing near the centre; the true coverage decides the label. Shaft half-widths
+    are log-uniform from 1.5 px to `widest` x P."""
     x, y = _grid(size)
     ang = _u(g, n, 0, 2 * math.pi)
     dx, dy = torch.cos(ang), torch.sin(ang)
-    r = torch.exp(_u(g, n, math.log(1.5), math.log(1.1 * size)))         # shaft half-width, px
+    r = torch.exp(_u(g, n, math.log(1.5), math.log(widest * size)))      # shaft half-width, px
     near = _coin(g, n, cover)
     off_near = _u(g, n, -0.85, 0.85) * r
     miss = torch.exp(_u(g, n, math.log(0.7), math.log(0.5 * size)))        # near misses are common

@@ -42,6 +42,7 @@ class TrainOptions(RunOptions):
     size: tuple[int, int] | None = None      # (H, W); coarse: the config's image_size; fine: the frames' size
     view: int = 64                           # fine: side of the square views, samples
     highlights: float = 0.0                  # fine: probability of pasted highlights per view (`fine_batch`)
+    instruments: float = 0.0                 # fine: probability of an instrument moving on its own per view triple
     init: str | None = None                  # weights to start from (a model or checkpoint file of this stage)
     gap: int = 2
     smooth_weight: float = 0.5
@@ -54,10 +55,11 @@ class TrainOptions(RunOptions):
         super().check()
         if self.gap < 1:
             raise InputError("--gap must be at least 1")
-        if not 0.0 <= self.highlights <= 1.0:
-            raise InputError("--highlights must be a probability in [0, 1]")
-        if self.highlights and self.stage != "fine":
-            raise InputError("--highlights applies to --stage fine only")
+        for name in ("highlights", "instruments"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise InputError(f"--{name} must be a probability in [0, 1]")
+            if getattr(self, name) and self.stage != "fine":
+                raise InputError(f"--{name} applies to --stage fine only")
 
 
 def lr_at(step: int, opts: TrainOptions) -> float:
@@ -110,7 +112,7 @@ def build_stage(opts: TrainOptions) -> Stage:
         def batch(bank: FrameBank, step: int, rank: int):
             rng = np.random.default_rng([opts.seed, rank, step])
             img_t, img_k = bank.sample(opts.batch_size, opts.gap, rng)
-            return fine_batch(img_t, img_k, opts.view, radius, rng, opts.highlights)
+            return fine_batch(img_t, img_k, opts.view, radius, rng, opts.highlights, opts.instruments)
 
         def validator():
             from s3tracker.train.validation import FineValidator

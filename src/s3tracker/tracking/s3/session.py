@@ -127,7 +127,8 @@ class S3Session(OnlineSession):
         """Points idx at old (n, 2) on the frame -> (positions (n, 2), still on the frame (n,),
         consistent (n,), probabilities (n, 2)). With support, the fine search is centred where
         the neighbours' moves carry a point, and a slipped point is put (and judged) there
-        instead (`support`); a point that moves on its own keeps its matches."""
+        instead (`support`); a point that moves on its own keeps its matches, searched for
+        around its own coarse match."""
         s, own = self.opt.neighbours, self.own.own[idx]
         guess, alike = None, self.alike.weights(idx, idx)
         if s.support:
@@ -136,7 +137,7 @@ class S3Session(OnlineSession):
             else:
                 moved = self.matcher.coarse(pair, old)
             guess = carried(old, moved, ~own, old, self.sigma, same=alike)
-            guess[own] = old[own] + self.velocity[idx[own]]
+            guess[own] = moved[own]        # its own match: its last move repeated runs off along a shaft
         m = self.matcher.match(pair, self.prev.gray, cur, old, idx, guess=guess)
         new, ok, prob = m.xy, m.ok, m.prob
         on = keep = inside(new, self.geo.width, self.geo.height)
