@@ -171,12 +171,9 @@ def local_views(img_t: torch.Tensor, img_k: torch.Tensor, size: int, g: torch.Ge
 def _moved(size: int, g: torch.Generator, n: int, shift: float, rotation_deg: float) -> torch.Tensor:
     """(n, S, S, 2) x/y samples: where each sample of a view shows a layer moved rigidly by up
     to `shift` samples and `rotation_deg` degrees about the view's centre."""
-    r = torch.arange(size, dtype=torch.float32) - size // 2
-    gy, gx = torch.meshgrid(r, r, indexing="ij")
-    u = torch.stack([gx, gy], -1).reshape(-1, 2)
-    d = shift * (2 * torch.rand(n, 1, 2, generator=g) - 1)
-    rot = _rotation(math.radians(rotation_deg) * (2 * torch.rand(n, generator=g) - 1))
-    return ((u[None] - d) @ rot + size // 2).reshape(n, size, size, 2)     # rot^T applied: the inverse
+    d = shift * (2 * torch.rand(n, 2, generator=g) - 1)
+    back = _rotation(math.radians(rotation_deg) * (2 * torch.rand(n, generator=g) - 1)).transpose(1, 2)
+    return view_grid(size // 2 - (back @ d[:, :, None]).squeeze(-1), back, size)    # the inverse motion
 
 
 def paste_instruments(vf_t: torch.Tensor, vf_k: torch.Tensor, vb_t: torch.Tensor, back: torch.Tensor,
