@@ -21,9 +21,16 @@ TINY = ModelConfig("small", channels=(8, 8, 16), stride=8, dim=16, blocks=2, win
                    image_size=(64, 80))
 
 
+def staged(options: dict) -> S3Options:
+    """The options, without support points unless asked for (the tests below drive a
+    session's stages with the points they give; `test_support_grid.py` tests the grid)."""
+    off = {"support_grid": 0} if options.get("support", True) else {}
+    return S3Options(**{**off, **options})
+
+
 def tiny_tracker(**options) -> S3Tracker:
     torch.manual_seed(0)
-    return S3Tracker(model=S3Net(TINY), options=S3Options(**options))
+    return S3Tracker(model=S3Net(TINY), options=staged(options))
 
 
 def shifting(frames: int, width: int = 160, height: int = 128, step: float = 2.0, occlude=None) -> np.ndarray:
@@ -106,7 +113,7 @@ def test_long_stream_keeps_memory_flat():
 def _trained(**options) -> S3Tracker:
     """The packaged checkpoint (part of the installation: fail, never skip, without it)."""
     try:
-        return S3Tracker(default_checkpoint(), options=S3Options(**options))
+        return S3Tracker(default_checkpoint(), options=staged(options))
     except Exception as exc:
         pytest.fail(f"default checkpoint unavailable: {exc}")
 

@@ -131,7 +131,9 @@ class SupportOptions:
     keeps following that match on its own, beside its supported track: a candidate for the
     rule, `references`, source "own"), own_moves (a point whose own track won moves on its
     own from there, its matches kept without support or slip check, while they stay
-    consistent and at `classifier_threshold`)."""
+    consistent and at `classifier_threshold`), support_grid (G > 0: for fewer than
+    `SPARSE_QUERIES` queries, a G-wide grid of support points added at the first frame,
+    tracked beside them and not reported, `support_grid.py`; 0: never)."""
 
     support: bool = True
     support_sigma: float = 0.2
@@ -142,13 +144,14 @@ class SupportOptions:
     motion_memory: int = 8
     own_track: bool = True
     own_moves: bool = True
+    support_grid: int = 8
 
     def __post_init__(self):
         _check_types(self)
         if self.guess not in GUESSES:
             raise InputError(f"guess must be one of {', '.join(GUESSES)}, got {self.guess!r}")
         _require(self, "positive", "support_sigma")
-        _require(self, "at least 0", "slip_threshold", "own_after", "motion_tau")
+        _require(self, "at least 0", "slip_threshold", "own_after", "motion_tau", "support_grid")
         _require(self, "at least 1", "motion_memory")
 
 

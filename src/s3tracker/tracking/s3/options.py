@@ -34,7 +34,7 @@ IDLE = [  # (names, when they do nothing: a test of the flat settings, why)
       "anchor_cycle", "query_cycle", "anchor_beats_track", "query_beats_track"),
      lambda o: not o["visibility"], "with visibility off"),
     (("support_sigma", "slip_threshold", "guess", "own_after", "motion_tau", "motion_memory", "own_track",
-      "own_moves"), lambda o: not o["support"], "with support off"),
+      "own_moves", "support_grid"), lambda o: not o["support"], "with support off"),
     (("motion_memory",), lambda o: o["motion_tau"] == 0, "with motion_tau 0"),
     (("guess",), lambda o: not o["fine"], "with fine off (the velocity guess needs the fine stage)"),
     (("own_after", "own_track", "own_moves"), lambda o: o["slip_threshold"] == 0, "with slip_threshold 0"),

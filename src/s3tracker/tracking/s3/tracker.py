@@ -3,6 +3,7 @@ registry's flat form `build`."""
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from s3tracker.tracking.base import Tracker
 from s3tracker.tracking.s3.frame import Networks
 from s3tracker.tracking.s3.options import S3Options
 from s3tracker.tracking.s3.session import S3Session
+from s3tracker.tracking.s3.support_grid import SPARSE_QUERIES, SupportGridSession
 
 DEFAULT_CHECKPOINT, DEFAULT_FINE, DEFAULT_VISIBILITY = PACKAGED["s3net"], PACKAGED["fine"], PACKAGED["visibility"]
 BACKENDS = ("torch", "onnxruntime")
@@ -105,8 +107,11 @@ class S3Tracker(Tracker):
     def networks(self) -> Networks:
         return Networks(self.model, self.fine, self.classifier, self.device)
 
-    def online(self, queries: np.ndarray) -> S3Session:
-        return S3Session(self.networks(), self.options, queries)
+    def online(self, queries: np.ndarray) -> S3Session | SupportGridSession:
+        make = partial(S3Session, self.networks(), self.options)
+        grid, sparse = self.options.neighbours.support_grid, len(np.reshape(queries, (-1, 3))) < SPARSE_QUERIES
+        return SupportGridSession(make, queries, grid) if grid and sparse and self.options.neighbours.support \
+            else make(queries)
 
 
 def build(checkpoint: str | Path | None = None, *, device: str = "cpu",
