@@ -160,12 +160,17 @@ def local_views(img_t: torch.Tensor, img_k: torch.Tensor, size: int, g: torch.Ge
                      * (1 + rel_scale * (2 * u[:, 7, None, None] - 1)))
     centre_b = centre_f + (lin_f @ shift[:, :, None]).squeeze(-1)
     grid_f, grid_b = view_grid(centre_f, lin_f, size), view_grid(centre_b, lin_b, size)
-    # tau: the b-view sample coordinates (origin at sample 0) of each f sample's pixel
-    rel = (grid_f.reshape(b, -1, 2) - centre_b[:, None]) @ torch.linalg.inv(lin_b).transpose(1, 2)
-    tau = (rel + size // 2).reshape(b, size, size, 2).permute(0, 3, 1, 2)
-    back = (grid_b.reshape(b, -1, 2) - centre_f[:, None]) @ torch.linalg.inv(lin_f).transpose(1, 2)
-    back = (back + size // 2).reshape(b, size, size, 2)
+    tau = view_samples(grid_f, centre_b, lin_b).permute(0, 3, 1, 2)     # each f sample's pixel in the b view
+    back = view_samples(grid_b, centre_f, lin_f)                          # each b sample's pixel in the f views
     return sample_view(img_t, grid_f), sample_view(img_k, grid_f), sample_view(img_t, grid_b), tau, back
+
+
+def view_samples(pixels: torch.Tensor, centre: torch.Tensor, linear: torch.Tensor) -> torch.Tensor:
+    """Pixel positions (B, S, S, 2) -> (B, S, S, 2) x/y sample coordinates (origin at
+    sample 0) of the view `view_grid(centre, linear, S)`: its inverse."""
+    b, size = pixels.shape[0], pixels.shape[1]
+    rel = (pixels.reshape(b, -1, 2) - centre[:, None]) @ torch.linalg.inv(linear).transpose(1, 2)
+    return (rel + size // 2).reshape(b, size, size, 2)
 
 
 def _moved(size: int, g: torch.Generator, n: int, shift: float, rotation_deg: float) -> torch.Tensor:
