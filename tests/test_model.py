@@ -5,11 +5,13 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from s3tracker.errors import InputError
 from s3tracker.model import CONFIGS, S3Net
 from s3tracker.model.checkpoint import load_model, read_checkpoint, save_checkpoint
 from s3tracker.model.config import ModelConfig
+from s3tracker.model.encoder import instance_norm
 from s3tracker.model.matching import affinity_logits, flow_at, transition, windowed_soft_argmax
 from s3tracker.model.position import sine_position
 from s3tracker.model.transformer import PairTransformer
@@ -89,6 +91,23 @@ def test_windowed_attention_is_global_attention_masked_to_shifted_windows(h, w, 
     ref = x.transpose(1, 2).reshape(4, 16, h, w)
     assert torch.allclose(out0, ref[:2], atol=1e-5) and torch.allclose(out1, ref[2:], atol=1e-5)
 
+
+
+def test_shifted_windows_run_under_bf16_autocast():
+    torch.manual_seed(0)
+    t = PairTransformer(16, 2, windows=2, ffn_expansion=1)
+    f0, f1 = torch.randn(1, 16, 8, 8), torch.randn(1, 16, 8, 8)
+    with torch.no_grad():
+        ref, _ = t(f0, f1)
+        with torch.autocast("cpu", dtype=torch.bfloat16):          # the shift mask follows the query's dtype
+            low, _ = t(f0, f1)
+    assert torch.allclose(low.float(), ref, atol=0.1)
+
+
+def test_encoder_norm_is_instance_norm():
+    x = torch.randn(2, 6, 9, 11) * 3 + 1
+    assert torch.allclose(instance_norm(6)(x), F.instance_norm(x), atol=1e-5)
+    assert not list(instance_norm(6).parameters()) and not list(instance_norm(6).buffers())
 
 def test_windowed_soft_argmax_reads_the_peak():
     h, w = 6, 7

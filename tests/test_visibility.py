@@ -82,6 +82,21 @@ def test_net_shape_and_probability():
         net(ref, cur[:, :, :8])
 
 
+
+def test_inference_copy_folds_the_batch_norms_and_gives_the_same_probabilities():
+    torch.manual_seed(0)
+    net = VisibilityNet(VisibilityConfig(patch_size=P, channels=(4, 8, 8, 8), hidden=8))
+    for m in net.modules():                       # running statistics and affine parameters away from 0 / 1
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5), m.bias.data.uniform_(-0.2, 0.2)
+    net.eval()
+    fast = net.for_inference()
+    ref, cur = torch.rand(6, 3, P, P), torch.rand(6, 3, P, P)
+    assert torch.allclose(fast(ref, cur), net(ref, cur), atol=1e-5)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())      # the network itself is left as it was
+
 def test_binary_scores():
     s = binary_scores(torch.tensor([1.0, -1.0, 1.0, 1.0]), torch.tensor([1.0, 0.0, 0.0, 1.0]))
     assert s["accuracy"] == 0.75 and s["visible_recall"] == 1.0 and s["occluded_recall"] == 0.5

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import nn
 
@@ -10,11 +12,18 @@ _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
 
 
+def instance_norm(channels: int) -> nn.GroupNorm:
+    """Instance norm without affine parameters (each sample's channel normalised over its
+    pixels), computed as a group norm with one group per channel: the same values (within
+    1e-6) and state (none), 4-5x faster on a CPU than torch's InstanceNorm2d."""
+    return nn.GroupNorm(channels, channels, affine=False)
+
+
 class ResidualBlock(nn.Module):
     """Two 3x3 convs, each followed by `norm` (instance norm here, batch norm in the
     visibility classifier), with a 1x1 projection shortcut where the shape changes."""
 
-    def __init__(self, cin: int, cout: int, stride: int, norm: type[nn.Module] = nn.InstanceNorm2d):
+    def __init__(self, cin: int, cout: int, stride: int, norm: Callable[[int], nn.Module] = instance_norm):
         super().__init__()
         self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
         self.norm1 = norm(cout)
@@ -41,7 +50,7 @@ class Encoder(nn.Module):
     def __init__(self, channels: tuple[int, int, int], dim: int, stride: int):
         super().__init__()
         c1, c2, c3 = channels
-        self.stem = nn.Sequential(nn.Conv2d(3, c1, 7, 2, 3, bias=False), nn.InstanceNorm2d(c1), nn.ReLU(inplace=True))
+        self.stem = nn.Sequential(nn.Conv2d(3, c1, 7, 2, 3, bias=False), instance_norm(c1), nn.ReLU(inplace=True))
         self.stage1 = nn.Sequential(ResidualBlock(c1, c1, 1), ResidualBlock(c1, c1, 1))
         self.stage2 = nn.Sequential(ResidualBlock(c1, c2, 2), ResidualBlock(c2, c2, 1))
         self.stage3 = nn.Sequential(ResidualBlock(c2, c3, 2 if stride == 8 else 1), ResidualBlock(c3, c3, 1))

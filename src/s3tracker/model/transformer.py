@@ -32,12 +32,14 @@ def _merge(x: torch.Tensor, windows: int, b: int, h: int, w: int) -> torch.Tenso
 
 
 @functools.lru_cache(maxsize=16)
-def _shift_mask(h: int, w: int, windows: int, device: torch.device, batch: int) -> torch.Tensor:
-    """(batch * windows^2, 1, L, L) bool, True where two tokens of a shifted window may
-    attend. Cached (a constant of the shapes), made outside inference mode so that a
-    mask first built while tracking can serve training too."""
+def _shift_mask(h: int, w: int, windows: int, device: torch.device, batch: int, dtype: torch.dtype) -> torch.Tensor:
+    """(batch * windows^2, 1, L, L) additive mask of `dtype`: 0 where two tokens of a shifted
+    window may attend, -inf elsewhere (the same attention as a boolean mask, and about twice
+    as fast in torch's CPU attention kernel). Cached (a constant of the shapes), made outside
+    inference mode so that a mask first built while tracking can serve training too."""
     with torch.inference_mode(False):
-        return _region_mask(h, w, windows, device).repeat(batch, 1, 1).unsqueeze(1)
+        allowed = _region_mask(h, w, windows, device).repeat(batch, 1, 1).unsqueeze(1)
+        return torch.zeros(allowed.shape, dtype=dtype, device=device).masked_fill(~allowed, float("-inf"))
 
 
 def _region_mask(h: int, w: int, windows: int, device: torch.device) -> torch.Tensor:
@@ -88,7 +90,7 @@ class AttentionLayer(nn.Module):
 
             q, k, v = split(q), split(k), split(v)
             if shift:
-                mask = _shift_mask(h, w, windows, x.device, b)
+                mask = _shift_mask(h, w, windows, x.device, b, q.dtype)
         msg = F.scaled_dot_product_attention(q.unsqueeze(1), k.unsqueeze(1), v.unsqueeze(1), attn_mask=mask)
         msg = msg.squeeze(1)                                             # (B*n*n, h'*w', C), or (B, H*W, C)
         if windows > 1:

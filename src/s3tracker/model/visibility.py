@@ -15,6 +15,7 @@ counts) into a two-layer head. About 10 MFLOP-MACs per point.
 
 from __future__ import annotations
 
+import copy
 import os
 from dataclasses import asdict, dataclass
 
@@ -126,11 +127,36 @@ class VisibilityNet(nn.Module):
         return self.head(self.stages(self.stem(x))).squeeze(1)
 
     @torch.no_grad()
+    def for_inference(self) -> "VisibilityNet":
+        """A copy for tracking: every batch norm (at its running statistics) folded into the
+        convolution before it, the weights channels_last; outputs within about 1e-6 of the
+        network's in eval mode, about 1.2x faster on a CPU. Not for training."""
+        net = copy.deepcopy(self).eval()
+        net.stem[0], net.stem[1] = _folded(net.stem[0], net.stem[1]), nn.Identity()
+        for block in net.stages:
+            block.conv1, block.norm1 = _folded(block.conv1, block.norm1), nn.Identity()
+            block.conv2, block.norm2 = _folded(block.conv2, block.norm2), nn.Identity()
+            if isinstance(block.skip, nn.Sequential):
+                block.skip[0], block.skip[1] = _folded(block.skip[0], block.skip[1]), nn.Identity()
+        return net.to(memory_format=torch.channels_last)
+
+    @torch.no_grad()
     def probability(self, ref: torch.Tensor, cur: torch.Tensor, chunk: int = 256) -> torch.Tensor:
         """(B,) probability of being visible, evaluated in chunks of `chunk` pairs."""
         if len(ref) == 0:
             return torch.zeros(0, device=ref.device)
         return torch.cat([torch.sigmoid(self(r, c)) for r, c in zip(ref.split(chunk), cur.split(chunk))])
+
+
+def _folded(conv: nn.Conv2d, norm: nn.BatchNorm2d) -> nn.Conv2d:
+    """conv followed by norm (eval mode) as one convolution with a bias."""
+    gain = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+    out = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                    conv.dilation, conv.groups, bias=True).to(conv.weight.device)
+    out.weight.copy_(conv.weight * gain[:, None, None, None])
+    bias = conv.bias if conv.bias is not None else torch.zeros_like(norm.running_mean)
+    out.bias.copy_((bias - norm.running_mean) * gain + norm.bias)
+    return out
 
 
 def load_visibility(path: str | os.PathLike, device: str | torch.device = "cpu") -> VisibilityNet:

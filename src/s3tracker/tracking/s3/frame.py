@@ -104,11 +104,11 @@ def read_frame(frame: np.ndarray, nets: Networks, geo: Geometry, antialias: floa
     h, w = nets.model.config.image_size
     with timer("resize"):
         small = cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
-        image = torch.from_numpy(small).to(nets.device).permute(2, 0, 1)[None].float() / 255.0
+        image = torch.from_numpy(small).to(nets.device).permute(2, 0, 1)[None].float().div_(255.0)
         full = None
         if nets.fine is not None:
             low = torch.from_numpy(low_pass(frame, geo.sample_px, antialias)).to(nets.device)
-            full = low.permute(2, 0, 1)[None].float() / 255.0
+            full = low.permute(2, 0, 1)[None].float().div_(255.0)     # in place: one float frame, not two
     return Frame(image, full, to_gray(frame), Encoding(nets.model, image, timer))
 
 

@@ -92,7 +92,7 @@ class S3Tracker(Tracker):
 
             path = visibility_checkpoint or installed_weights(DEFAULT_VISIBILITY, "visibility classifier",
                                                               "run without it with S3Options(visibility=False)")
-            self.classifier = load_visibility(path, self.device)
+            self.classifier = load_visibility(path, self.device).for_inference()
 
     @classmethod
     def load(cls, checkpoint: str | Path | None = None, *, device: str = "cpu",
