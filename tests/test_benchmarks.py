@@ -1,4 +1,4 @@
-"""The benchmark scripts end to end, at tiny sizes: latency.py (classical trackers only) and tune_visibility.py."""
+"""The benchmark scripts end to end, at tiny sizes: latency.py, settings_speed.py and tune_visibility.py."""
 
 import json
 import math
@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from conftest import HANG_S, load_benchmark
@@ -117,3 +118,29 @@ def test_live_ratios_are_against_lk_of_the_same_run():
     assert s3["latency_ratio_to_lk"] == 50.0 and math.isclose(s3["rate_ratio_to_lk"], 5.0 / 30.0)
     live.add_ratios([s3])                                          # no lk in the run: no ratio
     assert s3["latency_ratio_to_lk"] is None and s3["rate_ratio_to_lk"] is None
+
+
+SETTINGS_SPEED = LATENCY.with_name("settings_speed.py")
+
+
+def test_settings_speed_steps_each_variant_and_refuses_bad_ones_in_one_line(tmp_path: Path):
+    out = tmp_path / "speed.json"
+    base = [sys.executable, str(SETTINGS_SPEED), "--size", "160x128", "--frames", "4", "--warmup", "1", "--points", "4"]
+    proc = subprocess.run(base + ["--variant", "plain", "--variant", "alone:support_grid=0,own_track=false",
+                                  "--json", str(out)], capture_output=True, text=True, timeout=HANG_S)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "| plain | defaults |" in proc.stdout and "| alone | support_grid=0, own_track=False |" in proc.stdout
+    variants = json.loads(out.read_text())["variants"]
+    assert [v["name"] for v in variants] == ["plain", "alone"]
+    assert variants[1]["options"] == {"support_grid": 0, "own_track": False}
+    assert all(v["p95"] >= v["median"] > 0 for v in variants)
+    for bad in ("x:no_such_option=1", ":own_track=false"):
+        proc = subprocess.run(base + ["--variant", bad], capture_output=True, text=True, timeout=HANG_S)
+        assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and proc.stderr.startswith("error: "), proc.stderr
+
+
+def test_settings_speed_statistics():
+    stats = load_benchmark("settings_speed").stats
+    s = stats(np.arange(1.0, 101.0))
+    assert s["median"] == 50.5 and s["mean"] == 50.5
+    assert math.isclose(s["stir_score"], (s["p99"] + s["p95"] + s["mean"]) / 3)
