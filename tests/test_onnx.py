@@ -23,7 +23,8 @@ from s3tracker.model.visibility import load_visibility
 
 def _runners(folder: Path, **checkpoints):
     return (OnnxS3Net(folder, checkpoints.get("checkpoint")), OnnxFineNet(folder, checkpoints.get("fine")),
-            OnnxVisibilityNet(folder, checkpoints.get("visibility")))
+            OnnxVisibilityNet(folder, checkpoints.get("visibility")),
+            OnnxVisibilityNet(folder, checkpoints.get("report"), graph="report"))
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def export_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def torch_nets():
     return (load_model(packaged_weights("s3net")), load_fine(packaged_weights("fine")),
-            load_visibility(packaged_weights("visibility")))
+            load_visibility(packaged_weights("visibility")), load_visibility(packaged_weights("report")))
 
 
 @pytest.fixture(scope="module")
@@ -62,8 +63,9 @@ def test_export_writes_every_graph_with_config_and_checksums(export_dir, torch_n
     names = sorted(p.name for p in export_dir.iterdir())
     assert names == sorted([MANIFEST] + [f"{g}.{ext}" for g in GRAPHS for ext in ("onnx", "json")])
     manifest = json.loads((export_dir / MANIFEST).read_text())
-    net, fine, vis = torch_nets
-    configs = {"encoder": net.config, "pair": net.config, "fine": fine.config, "visibility": vis.config}
+    net, fine, vis, report = torch_nets
+    configs = {"encoder": net.config, "pair": net.config, "fine": fine.config, "visibility": vis.config,
+               "report": report.config}
     for name, spec in GRAPHS.items():
         entry = manifest["graphs"][name]
         assert entry["onnx_sha256"] == sha256_file(export_dir / f"{name}.onnx")
@@ -115,8 +117,9 @@ def test_fine_graph_matches_torch_and_serves_the_fine_matcher(runners, torch_net
     assert float((xy0 - xy1).abs().max()) < 1e-3 and float((fb0 - fb1).abs().max()) < 1e-3
 
 
-def test_visibility_graph_matches_torch(runners, torch_nets):
-    vis, onnx_vis = torch_nets[2], runners[2]
+@pytest.mark.parametrize("which", [2, 3], ids=["visibility", "report"])
+def test_classifier_graphs_match_torch(which, runners, torch_nets):
+    vis, onnx_vis = torch_nets[which], runners[which]
     p = vis.patch_size
     assert onnx_vis.patch_size == p and onnx_vis.config == vis.config
     ref, cur = _images(5, 3, p, p, seed=10), _images(5, 3, p, p, seed=20)
@@ -254,9 +257,11 @@ def test_the_tracker_on_backend_onnxruntime_gives_the_torch_tracks(export_dir, t
     ref = S3Tracker.load().track(clip.frames, queries)
     tracker = S3Tracker.load(backend="onnxruntime", onnx=export_dir)
     assert isinstance(tracker.model, OnnxS3Net) and isinstance(tracker.classifier, OnnxVisibilityNet)
+    assert isinstance(tracker.reporter, OnnxVisibilityNet)
     got = tracker.track(clip.frames, queries)
     assert np.abs(got.tracks - ref.tracks).max() <= 0.05
     assert np.array_equal(got.visible, ref.visible)
+    assert np.abs(got.visible_prob - ref.visible_prob).max() <= 1e-3
     video, out = write_moving_video(tmp_path / "clip.mp4", frames=6), tmp_path / "t.npz"
     assert main(["track", str(video), "--grid", "3", "--backend", "onnxruntime", "--onnx", str(export_dir),
                  "--output", str(out)]) == 0

@@ -489,12 +489,38 @@ class ScheduledClassifier:
         return torch.full((len(ref),), self.schedule[self.session.t])
 
 
-def _scheduled(schedule: list[float], frames: np.ndarray, q: np.ndarray, **options):
+def _scheduled(schedule: list[float], frames: np.ndarray, q: np.ndarray, reporter: list[float] | None = None,
+               **options):
+    """Track with the tracker's classifier, and its reporter (the reported flag's), replaced by
+    `ScheduledClassifier`s of `schedule` (the reporter's: `reporter`, default the same)
+    -> (tracks (T, N, 2), visible (T, N), the session)."""
     tracker = _trained(**options)
-    fake = tracker.classifier = ScheduledClassifier(tracker.classifier, schedule)
-    session = fake.session = tracker.online(q)
+    fakes = [ScheduledClassifier(tracker.classifier, s) for s in (schedule, reporter or schedule)]
+    tracker.classifier, tracker.reporter = fakes
+    session = fakes[0].session = fakes[1].session = tracker.online(q)
     steps = [session.step(f) for f in frames]
     return np.stack([s[0] for s in steps]), np.stack([s[1] for s in steps]), session
+
+
+def test_a_point_either_classifier_sees_is_reported_visible_and_the_reporter_moves_no_position():
+    frames = shifting(10, step=1.0)
+    q = np.array([[0, 60, 50], [0, 90, 70], [0, 110, 60]], np.float64)
+    assert _trained().reporter is not None                 # the packaged reporter, apart from the classifier
+    xy_low, vis_low, low = _scheduled([0.2] * 10, frames, q, reporter=[0.2] * 10)
+    xy_high, vis_high, high = _scheduled([0.2] * 10, frames, q, reporter=[0.99] * 10)
+    _, vis_either, _ = _scheduled([0.99] * 10, frames, q, reporter=[0.2] * 10)
+    assert not vis_low[1:].any() and vis_high.all() and vis_either.all()
+    assert (low.visible_prob[1:] <= np.float32(0.2)).all() and (high.visible_prob[1:] == np.float32(0.99)).all()
+    assert not low.found.any() and np.array_equal(low.found, high.found)     # recovery reads the classifier alone
+    assert np.array_equal(xy_low, xy_high)
+
+
+def test_a_classifier_of_ones_own_serves_the_reported_flag_too():
+    from s3tracker.model.checkpoint import PACKAGED, packaged
+
+    own = packaged(PACKAGED["report"])                      # any classifier checkpoint stands in for one's own
+    assert S3Tracker.load(visibility_checkpoint=own).reporter is None
+    assert S3Tracker.load(report_checkpoint=packaged(PACKAGED["visibility"])).reporter is None
 
 
 def test_a_hidden_point_seen_for_refind_frames_in_a_row_is_visible_again_and_positions_do_not_change():
@@ -534,7 +560,8 @@ def test_a_sure_look_outweighs_a_failed_cycle_check_only_in_the_reported_flag(mo
 
 
 @pytest.mark.parametrize("missing, stage", [("fine.safetensors", "fine stage"),
-                                            ("visibility.safetensors", "visibility classifier")])
+                                            ("visibility.safetensors", "visibility classifier"),
+                                            ("visibility_report.safetensors", "reported flag's classifier")])
 def test_a_missing_packaged_stage_is_an_error_not_a_weaker_tracker(missing, stage, monkeypatch, tmp_path):
     import s3tracker.tracking.s3.tracker as s3
 
@@ -543,6 +570,8 @@ def test_a_missing_packaged_stage_is_an_error_not_a_weaker_tracker(missing, stag
     with pytest.raises(InputError, match=f"packaged {stage} is missing"):
         S3Tracker.load()
     off = {"fine": False} if stage == "fine stage" else {"visibility": False}
+    if missing == "visibility_report.safetensors":
+        assert S3Tracker.load(report_checkpoint=packaged("visibility.safetensors")).reporter is None
     assert S3Tracker.load(options=S3Options(**off))              # asked for explicitly: fine
 
 

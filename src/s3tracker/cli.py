@@ -73,12 +73,15 @@ OPTION_HELP = ("a tracker setting, repeatable, value in JSON: for the s3 tracker
 
 
 def _checkpoint_arguments(p: argparse.ArgumentParser, what: str) -> None:
-    """--checkpoint, --fine-checkpoint and --visibility-checkpoint, `what` they are for."""
+    """--checkpoint, --fine-checkpoint, --visibility-checkpoint and --report-checkpoint, `what`
+    they are for."""
     p.add_argument("--checkpoint", help=f"coarse model checkpoint (.safetensors) {what} (default: the packaged one)")
     p.add_argument("--fine-checkpoint", help=f"fine-stage checkpoint (train --stage fine) {what} (default: the "
                                              "packaged one)")
     p.add_argument("--visibility-checkpoint", help=f"visibility classifier checkpoint {what} (default: the "
                                                    "packaged one)")
+    p.add_argument("--report-checkpoint", help=f"the reported flag's classifier checkpoint {what} (default: the "
+                                               "packaged one, or --visibility-checkpoint's where that is given)")
 
 
 def _tracker_arguments(p: argparse.ArgumentParser) -> None:
@@ -103,7 +106,8 @@ def _tracker_options(args: argparse.Namespace) -> dict:
     the tracker does not take is refused when it is made)."""
     from s3tracker.tracking import parse_options
 
-    opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "device", "backend", "onnx")
+    opts = {k: v for k in ("checkpoint", "fine_checkpoint", "visibility_checkpoint", "report_checkpoint", "device",
+                           "backend", "onnx")
             if (v := getattr(args, k, None))}
     if getattr(args, "stereo", False) and not args.tracker.startswith("s3"):
         opts.pop("device", None)                 # the learned disparity's, `commands.stereo` passes it on
@@ -214,8 +218,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     from s3tracker.model.onnx_export import export_onnx
 
     manifest = export_onnx(args.onnx, checkpoint=args.checkpoint, fine_checkpoint=args.fine_checkpoint,
-                           visibility_checkpoint=args.visibility_checkpoint)
-    print(f"onnx: {args.onnx}  (encoder, pair, fine and visibility graphs, their configs, {manifest.name})")
+                           visibility_checkpoint=args.visibility_checkpoint, report_checkpoint=args.report_checkpoint)
+    print(f"onnx: {args.onnx}  (encoder, pair, fine, visibility and report graphs, their configs, {manifest.name})")
     return 0
 
 

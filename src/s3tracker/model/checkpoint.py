@@ -24,8 +24,10 @@ from s3tracker.model.network import S3Net
 
 FORMAT_VERSION = 1
 
-PACKAGED = {"s3net": "s3_small.safetensors", "fine": "fine.safetensors", "visibility": "visibility.safetensors"}
-"""The packaged weights of each checkpoint kind (`s3tracker/weights/`), the tracker's defaults."""
+PACKAGED = {"s3net": "s3_small.safetensors", "fine": "fine.safetensors", "visibility": "visibility.safetensors",
+            "report": "visibility_report.safetensors"}
+"""The packaged weights of each checkpoint kind (`s3tracker/weights/`), the tracker's defaults
+("report": the visibility classifier of the reported flag, a classifier checkpoint too)."""
 
 
 def packaged(name: str) -> Path:

@@ -1,4 +1,4 @@
-"""Export the s3 tracker's four networks as ONNX graphs (`s3tracker export --onnx DIR`).
+"""Export the s3 tracker's networks as ONNX graphs (`s3tracker export --onnx DIR`).
 
 Graphs (`onnx_manifest.GRAPHS`), each the call the tracker makes of its torch module:
 - encoder: `S3Net.encode`, image (batch, 3, H, W) in [0, 1] -> (batch, d, H/stride, W/stride);
@@ -8,6 +8,7 @@ Graphs (`onnx_manifest.GRAPHS`), each the call the tracker makes of its torch mo
 - fine: `FineNet`, patches (n, 3, S, S') -> unit descriptors (n, dim, S, S'); n, S, S' dynamic
   (`FineMatcher` asks for windows of two sizes, the stereo disparity for others).
 - visibility: `VisibilityNet`, ref, cur (n, 3, P, P) -> logits (n,); n dynamic.
+- report: the same network with the reported flag's weights (`S3Tracker`'s reporter).
 
 The TorchScript-based exporter (`torch.onnx.export(..., dynamo=False)`) writes them: it
 needs only the `onnx` package, exports these networks in seconds, and traces with real
@@ -74,11 +75,13 @@ def _rand(generator: torch.Generator, *shape: int) -> torch.Tensor:
 
 def export_onnx(out: str | os.PathLike, checkpoint: str | os.PathLike | None = None,
                 fine_checkpoint: str | os.PathLike | None = None,
-                visibility_checkpoint: str | os.PathLike | None = None) -> Path:
-    """Write the four graphs, their configs and the manifest into folder `out` (created, or
-    an earlier export there replaced; written into a temporary folder beside it and renamed,
-    so a failure leaves whatever was at `out` as it was). Checkpoints default to the
-    packaged weights. -> the manifest's path. `InputError` for a bad checkpoint, an output
+                visibility_checkpoint: str | os.PathLike | None = None,
+                report_checkpoint: str | os.PathLike | None = None) -> Path:
+    """Write the graphs, their configs and the manifest into folder `out` (created, or an
+    earlier export there replaced; written into a temporary folder beside it and renamed, so
+    a failure leaves whatever was at `out` as it was). Checkpoints default to the packaged
+    weights, the reporter's as `S3Tracker`'s does (with a visibility_checkpoint of one's own,
+    that classifier). -> the manifest's path. `InputError` for a bad checkpoint, an output
     that cannot be written, the `onnx`/`onnxruntime` packages missing, or a graph that
     differs from its torch module by more than `TOLERANCE`."""
     onnx = require("onnx", "the ONNX export")
@@ -86,10 +89,12 @@ def export_onnx(out: str | os.PathLike, checkpoint: str | os.PathLike | None = N
     sources = {"s3net": Path(checkpoint) if checkpoint else packaged_weights("s3net"),
                "fine": Path(fine_checkpoint) if fine_checkpoint else packaged_weights("fine"),
                "visibility": Path(visibility_checkpoint) if visibility_checkpoint else packaged_weights("visibility")}
+    sources["report"] = Path(report_checkpoint or visibility_checkpoint or packaged_weights("report"))
     with atomic_folder(out) as tmp:          # checks the output first: nothing is loaded for a bad one
-        net, fine, vis = load_model(sources["s3net"]), load_fine(sources["fine"]), load_visibility(sources["visibility"])
+        net, fine = load_model(sources["s3net"]), load_fine(sources["fine"])
+        vis, report = load_visibility(sources["visibility"]), load_visibility(sources["report"])
         digests = {kind: checkpoint_sha256(path) for kind, path in sources.items()}
-        cases = _graph_cases(net, fine, vis)
+        cases = _graph_cases(net, fine, vis, report)
         manifest = {"format": FORMAT_VERSION, "opset": OPSET, "versions": _versions(onnx), "graphs": {}}
         for name, (module, examples, sizes, config, extra) in cases.items():
             spec = GRAPHS[name]
@@ -108,7 +113,7 @@ def export_onnx(out: str | os.PathLike, checkpoint: str | os.PathLike | None = N
     return Path(out) / MANIFEST
 
 
-def _graph_cases(net: S3Net, fine: nn.Module, vis: nn.Module) -> dict[str, tuple]:
+def _graph_cases(net: S3Net, fine: nn.Module, vis: nn.Module, report: nn.Module) -> dict[str, tuple]:
     """Per graph: (module to trace, example inputs (the first traced, all checked), sizes that
     resolve its spec's fixed axes, its network config, extra config entries)."""
     g = torch.Generator().manual_seed(26)
@@ -119,6 +124,7 @@ def _graph_cases(net: S3Net, fine: nn.Module, vis: nn.Module) -> dict[str, tuple
     matcher = FineMatcher(fine)
     sides = [2 * r + 1 + 2 * MARGIN for r in (matcher.radius, matcher.back_radius)]   # the windows it asks for
     p = vis.patch_size
+    pairs = [(_rand(g, 4, 3, p, p), _rand(g, 4, 3, p, p)), (_rand(g, 1, 3, p, p), _rand(g, 1, 3, p, p))]
     half = (h // 2 // cfg.stride * cfg.stride, w // 2 // cfg.stride * cfg.stride)
     return {
         "encoder": (_Encode(net), [(_rand(g, 1, 3, h, w),), (_rand(g, 2, 3, *half),)], {"d": cfg.dim}, cfg, {}),
@@ -126,8 +132,8 @@ def _graph_cases(net: S3Net, fine: nn.Module, vis: nn.Module) -> dict[str, tuple
         "fine": (fine, [(_rand(g, 5, 3, sides[0], sides[0]),), (_rand(g, 2, 3, sides[1], sides[1]),),
                         (_rand(g, 1, 3, sides[1], sides[0]),)],
                  {"d": fine.config.dim}, fine.config, {"log_scale": float(fine.log_scale.detach())}),
-        "visibility": (vis, [(_rand(g, 4, 3, p, p), _rand(g, 4, 3, p, p)), (_rand(g, 1, 3, p, p), _rand(g, 1, 3, p, p))],
-                       {"p": p}, vis.config, {}),
+        "visibility": (vis, pairs, {"p": p}, vis.config, {}),
+        "report": (report, pairs, {"p": report.patch_size}, report.config, {}),
     }
 
 

@@ -58,14 +58,18 @@ GRAPHS: dict[str, GraphSpec] = {
     # VisibilityNet: reference and current patches -> one visibility logit per point.
     "visibility": GraphSpec("visibility", "visibility", {"ref": ("n", 3, "p", "p"), "cur": ("n", 3, "p", "p")},
                             {"logits": ("n",)}),
+    # The same network with the reported flag's weights.
+    "report": GraphSpec("report", "report", {"ref": ("n", 3, "p", "p"), "cur": ("n", 3, "p", "p")},
+                        {"logits": ("n",)}),
 }
 
-FLAGS = {"s3net": "--checkpoint", "fine": "--fine-checkpoint", "visibility": "--visibility-checkpoint"}
+FLAGS = {"s3net": "--checkpoint", "fine": "--fine-checkpoint", "visibility": "--visibility-checkpoint",
+         "report": "--report-checkpoint"}
 """The `s3tracker export` option that names each kind's checkpoint."""
 
 
 def packaged_weights(kind: str) -> Path:
-    """The packaged checkpoint of `kind` ("s3net", "fine", "visibility"); `InputError` if
+    """The packaged checkpoint of `kind` ("s3net", "fine", "visibility", "report"); `InputError` if
     the installation lacks it."""
     path = packaged(PACKAGED[kind])
     if not path.is_file():

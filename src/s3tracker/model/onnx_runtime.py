@@ -145,13 +145,14 @@ class OnnxFineNet:
 
 
 class OnnxVisibilityNet:
-    """`VisibilityNet` from an export's visibility graph: net(ref, cur (B, 3, P, P) in [0, 1])
-    -> (B,) logits, `.probability`, `.patch_size`, `.config`. `visibility_checkpoint`: the
-    classifier checkpoint it must come from (default: the packaged one)."""
+    """`VisibilityNet` from an export's classifier graph (`graph` "visibility", or "report" for
+    the reported flag's): net(ref, cur (B, 3, P, P) in [0, 1]) -> (B,) logits, `.probability`,
+    `.patch_size`, `.config`. `visibility_checkpoint`: the classifier checkpoint it must come
+    from (default: the graph's packaged one)."""
 
     def __init__(self, folder: str | os.PathLike, visibility_checkpoint: str | os.PathLike | None = None, *,
-                 threads: int | None = None):
-        self.graph = OnnxGraph(folder, "visibility", visibility_checkpoint, threads)
+                 graph: str = "visibility", threads: int | None = None):
+        self.graph = OnnxGraph(folder, graph, visibility_checkpoint, threads)
         self.config: VisibilityConfig = self.graph.config(VisibilityConfig)
         self.patch_size = self.config.patch_size
 

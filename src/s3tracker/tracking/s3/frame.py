@@ -21,13 +21,15 @@ from s3tracker.tracking.classical import to_gray
 
 
 class Networks(NamedTuple):
-    """The tracker's networks: the coarse `S3Net`, the fine stage (`FineMatcher`) and the
-    visibility classifier (each None where the options turn it off), on `device`."""
+    """The tracker's networks: the coarse `S3Net`, the fine stage (`FineMatcher`), the
+    visibility classifier that steers recovery and the one of the reported flag (`reporter`;
+    None: the same classifier) (each None where the options turn it off), on `device`."""
 
     model: S3Net
     fine: object | None
     classifier: object | None
     device: torch.device
+    reporter: object | None = None
 
 
 @dataclass(frozen=True)

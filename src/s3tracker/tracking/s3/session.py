@@ -40,7 +40,7 @@ class S3Session(OnlineSession):
         self.found = np.zeros(n, bool)                 # (N,) trusted by the query look (steers recovery)
         self.prob = np.zeros(n, np.float32) if opt.check.visibility else None    # (N,) `visible_prob`
         self.fine = FineStage(nets.fine, opt.fine_stage, nets.device, self.timer) if nets.fine is not None else None
-        self.looks = Looks(nets.classifier, opt.check, n) if nets.classifier is not None else None
+        self.looks = Looks(nets.classifier, opt.check, n, nets.reporter) if nets.classifier is not None else None
         self.flag = ReportedFlag(n, opt.check)
         self.own = OwnMotion(n, opt.neighbours)
         self.alike = MotionAffinity(n, opt.neighbours)

@@ -19,6 +19,7 @@ from s3tracker.tracking.s3.session import S3Session
 from s3tracker.tracking.s3.support_grid import SPARSE_QUERIES, SupportGridSession
 
 DEFAULT_CHECKPOINT, DEFAULT_FINE, DEFAULT_VISIBILITY = PACKAGED["s3net"], PACKAGED["fine"], PACKAGED["visibility"]
+DEFAULT_REPORT = PACKAGED["report"]
 BACKENDS = ("torch", "onnxruntime")
 
 
@@ -47,8 +48,11 @@ class S3Tracker(Tracker):
         S3Tracker.load(device="cuda", options=S3Options(refine=True))
 
     checkpoint: the coarse network (default: the packaged one); visibility_checkpoint,
-    fine_checkpoint: the classifier and the fine stage (default: the packaged ones); model,
-    fine_net: networks already in memory instead of the checkpoints. backend "onnxruntime":
+    fine_checkpoint: the classifier and the fine stage (default: the packaged ones);
+    report_checkpoint: the classifier of the reported flag (`visible`, `visible_prob`; it
+    moves no position; default: the packaged reporter, or with a visibility_checkpoint of
+    one's own, that classifier); model, fine_net: networks already in memory instead of the
+    checkpoints. backend "onnxruntime":
     the networks run as ONNX graphs on ONNX Runtime's CPU provider (`s3tracker export
     --onnx`; from the export in folder `onnx`, by default one made now in a temporary
     folder), the tracking logic unchanged (docs/onnx.md)."""
@@ -57,7 +61,8 @@ class S3Tracker(Tracker):
 
     def __init__(self, checkpoint: str | Path | None = None, *, device: str = "cpu",
                  visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
-                 options: S3Options = S3Options(), model: S3Net | None = None,
+                 report_checkpoint: str | Path | None = None, options: S3Options = S3Options(),
+                 model: S3Net | None = None,
                  fine_net: torch.nn.Module | None = None, backend: str = "torch", onnx: str | Path | None = None):
         if not isinstance(options, S3Options):
             raise InputError(f"options must be an S3Options, got {type(options).__name__}")
@@ -72,7 +77,8 @@ class S3Tracker(Tracker):
         if backend == "onnxruntime":
             if self.device.type != "cpu":
                 raise InputError("backend 'onnxruntime' runs on the CPU: leave the device at cpu")
-            model, fine_net, classifier = _onnx_networks(onnx, checkpoint, fine_checkpoint, visibility_checkpoint)
+            model, fine_net, classifier, reporter = _onnx_networks(onnx, checkpoint, fine_checkpoint,
+                                                                   visibility_checkpoint, report_checkpoint)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
         self.fine = None
         if options.fine_stage.fine:
@@ -84,28 +90,33 @@ class S3Tracker(Tracker):
                 fine_net = load_fine(path, self.device)
             self.fine = FineMatcher(fine_net, tolerance=options.rule.direct_tolerance,
                                     recentre=options.fine_stage.recentre)
-        self.classifier = None
+        self.classifier = self.reporter = None
         if options.check.visibility and backend == "onnxruntime":
-            self.classifier = classifier
+            self.classifier, self.reporter = classifier, reporter
         elif options.check.visibility:
             from s3tracker.model.visibility import load_visibility
 
             path = visibility_checkpoint or installed_weights(DEFAULT_VISIBILITY, "visibility classifier",
                                                               "run without it with S3Options(visibility=False)")
             self.classifier = load_visibility(path, self.device).for_inference()
+            report = report_checkpoint or visibility_checkpoint or installed_weights(
+                DEFAULT_REPORT, "reported flag's classifier", "give one with report_checkpoint")
+            if Path(report) != Path(path):
+                self.reporter = load_visibility(report, self.device).for_inference()
 
     @classmethod
     def load(cls, checkpoint: str | Path | None = None, *, device: str = "cpu",
              visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
-             options: S3Options = S3Options(), backend: str = "torch", onnx: str | Path | None = None
-             ) -> "S3Tracker":
+             report_checkpoint: str | Path | None = None, options: S3Options = S3Options(),
+             backend: str = "torch", onnx: str | Path | None = None) -> "S3Tracker":
         """From checkpoint files only (the packaged ones by default); the same keywords as
         `S3Tracker(...)`, less the in-memory networks."""
         return cls(checkpoint, device=device, visibility_checkpoint=visibility_checkpoint,
-                   fine_checkpoint=fine_checkpoint, options=options, backend=backend, onnx=onnx)
+                   fine_checkpoint=fine_checkpoint, report_checkpoint=report_checkpoint, options=options,
+                   backend=backend, onnx=onnx)
 
     def networks(self) -> Networks:
-        return Networks(self.model, self.fine, self.classifier, self.device)
+        return Networks(self.model, self.fine, self.classifier, self.device, self.reporter)
 
     def online(self, queries: np.ndarray) -> S3Session | SupportGridSession:
         make = partial(S3Session, self.networks(), self.options)
@@ -116,18 +127,20 @@ class S3Tracker(Tracker):
 
 def build(checkpoint: str | Path | None = None, *, device: str = "cpu",
           visibility_checkpoint: str | Path | None = None, fine_checkpoint: str | Path | None = None,
-          backend: str = "torch", onnx: str | Path | None = None, **options) -> S3Tracker:
+          report_checkpoint: str | Path | None = None, backend: str = "torch", onnx: str | Path | None = None,
+          **options) -> S3Tracker:
     """The registry's (and `make_tracker`'s) flat form: `S3Tracker.load`'s keywords plus any
     `S3Options` keyword (`build(refine=True, max_anchors=0)`); `InputError` for a keyword that
     is neither."""
     return S3Tracker.load(checkpoint, device=device, visibility_checkpoint=visibility_checkpoint,
-                          fine_checkpoint=fine_checkpoint, options=S3Options(**options), backend=backend, onnx=onnx)
+                          fine_checkpoint=fine_checkpoint, report_checkpoint=report_checkpoint,
+                          options=S3Options(**options), backend=backend, onnx=onnx)
 
 
-def _onnx_networks(folder, checkpoint, fine_checkpoint, visibility_checkpoint) -> tuple:
-    """(coarse, fine, classifier) ONNX Runtime stand-ins from the export in `folder`, checked
-    against the checkpoints; with no folder, an export made now into a temporary folder
-    (removed when the process ends)."""
+def _onnx_networks(folder, checkpoint, fine_checkpoint, visibility_checkpoint, report_checkpoint) -> tuple:
+    """(coarse, fine, classifier, reporter) ONNX Runtime stand-ins from the export in `folder`,
+    checked against the checkpoints; with no folder, an export made now into a temporary
+    folder (removed when the process ends)."""
     from s3tracker.model.onnx_runtime import OnnxFineNet, OnnxS3Net, OnnxVisibilityNet
 
     if folder is None:
@@ -140,6 +153,7 @@ def _onnx_networks(folder, checkpoint, fine_checkpoint, visibility_checkpoint) -
         root = Path(tempfile.mkdtemp(prefix="s3tracker-onnx-"))
         atexit.register(shutil.rmtree, root, ignore_errors=True)
         folder = root / "export"
-        export_onnx(folder, checkpoint, fine_checkpoint, visibility_checkpoint)
+        export_onnx(folder, checkpoint, fine_checkpoint, visibility_checkpoint, report_checkpoint)
     return (OnnxS3Net(folder, checkpoint), OnnxFineNet(folder, fine_checkpoint),
-            OnnxVisibilityNet(folder, visibility_checkpoint))
+            OnnxVisibilityNet(folder, visibility_checkpoint),
+            OnnxVisibilityNet(folder, report_checkpoint or visibility_checkpoint, graph="report"))

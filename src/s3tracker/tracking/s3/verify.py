@@ -5,8 +5,10 @@ for) with the patch at its new position, both sampled from the working-size fram
 training. `found` (`hysteresis` on the query look) steers rollback and re-detection: a
 visible point is lost below `classifier_threshold`, a hidden one is found again only at
 `refind_threshold`, so that the edge of an occluder does not pass for the point. What is
-reported (`ReportedFlag`) also asks a recent look of the point, K to 2K frames old
-(`appearance_lag`), so that a slow real change of look does not pass for an occluder; a
+reported (`ReportedFlag`) also asks the reporter, a classifier that has seen real changes
+of look (`Networks.reporter`; positions never read it), of the query look and of a recent
+look of the point, K to 2K frames old (`appearance_lag`), so that a slow real change of
+look does not pass for an occluder; a
 hidden point is visible again after `refind_frames` frames in a row consistent and at
 `classifier_threshold`; and a look at `override_threshold` outweighs a failed cycle check
 (`cycle_override`): the check says the match is ambiguous, not that the point is hidden
@@ -29,12 +31,12 @@ def hysteresis(ok: np.ndarray, prob: np.ndarray, was_visible: np.ndarray, opt: V
 
 
 class Looks:
-    """The classifier with each point's looks (N, 3, P, P): `ref` at its query frame,
-    `recent` a sure look at least `appearance_lag` frames old, `pending` the next one
-    (taken at `pending_t` (N,))."""
+    """The classifiers (`reporter`: the reported flag's; None: `classifier`) with each
+    point's looks (N, 3, P, P): `ref` at its query frame, `recent` a sure look at least
+    `appearance_lag` frames old, `pending` the next one (taken at `pending_t` (N,))."""
 
-    def __init__(self, classifier, opt: VisibilityOptions, n: int):
-        self.classifier, self.opt = classifier, opt
+    def __init__(self, classifier, opt: VisibilityOptions, n: int, reporter=None):
+        self.classifier, self.reporter, self.opt = classifier, reporter or classifier, opt
         self.ref: torch.Tensor | None = None
         self.recent: torch.Tensor | None = None
         self.pending: torch.Tensor | None = None
@@ -67,14 +69,18 @@ class Looks:
 
     @torch.inference_mode()
     def classify(self, idx: np.ndarray, xy: np.ndarray, image: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
-        """(n, 2) probabilities that points idx are visible at xy (n, 2) px: [:, 0] from their
-        query look (it steers recovery); [:, 1] the reported one: with `appearance_lag`, the
-        larger of that and the probability from their recent look."""
+        """(n, 2) probabilities that points idx are visible at xy (n, 2) px: [:, 0] the
+        classifier's from their query look (it steers recovery); [:, 1] the reported one, the
+        largest of that, the reporter's from their query look and, with `appearance_lag`,
+        the reporter's from their recent look (either classifier seeing the point is enough:
+        the classifier knows points on instruments, the reporter real changes of look)."""
         t = torch.from_numpy(idx).to(self.ref.device)
         cur = self.patches(image, xy, size)
-        query = self.classifier.probability(self.ref[t], cur)
-        seen = torch.maximum(query, self.classifier.probability(self.recent[t], cur)) \
-            if self.opt.appearance_lag and len(idx) else query
+        query = seen = self.classifier.probability(self.ref[t], cur)
+        if self.reporter is not self.classifier:
+            seen = torch.maximum(query, self.reporter.probability(self.ref[t], cur))
+        if self.opt.appearance_lag and len(idx):
+            seen = torch.maximum(seen, self.reporter.probability(self.recent[t], cur))
         return torch.stack([query, seen], 1).float().cpu().numpy()
 
     @torch.inference_mode()
