@@ -9,9 +9,9 @@ model's working size (frames resized to 320x256; at 1280x1024 the fine stage sam
 2 px): the encoder on one working-size frame, the pair transformer on two encodings, the fine
 net on `--points` windows of 35 x 35 samples (the search window) and of 27 x 27 (the
 re-centred read and each new reference), the classifier on `--points` patch pairs (called
-three times a frame: the recovery's classifier on the query look, the reported flag's on the
-query look and the recent look; both have one architecture). "frame" adds these up, the
-classifier three times (re-detection's extra pair transformer, every other frame, left out).
+four times a frame: the recovery's classifier and the reported flag's, one architecture, each
+on the query look and the recent look). "frame" adds these up, the classifier four times
+(re-detection's extra pair transformer, every other frame, left out).
 
 Torch (the packaged weights, `inference_mode`, the fine net on a channels_last input as
 `FineMatcher.features` gives it) and the ONNX Runtime runners (`model.onnx_runtime`, the
@@ -82,8 +82,8 @@ def cases(folder: str, points: int) -> dict[str, tuple[Callable, Callable, int]]
         f"pair ({tuple(e0.shape)} x 2)": (lambda: net.pair(e0, e1), lambda: o_net.pair(e0, e1), 1),
         f"fine ({points}, 3, {big}, {big})": (lambda: fine(win[big]), lambda: o_fine(win[big]), 1),
         f"fine ({points}, 3, {small}, {small})": (lambda: fine(win[small]), lambda: o_fine(win[small]), 1),
-        f"visibility ({points}, 3, {p}, {p}) x 3": (lambda: vis.probability(ref, cur),
-                                                    lambda: o_vis.probability(ref, cur), 3),
+        f"visibility ({points}, 3, {p}, {p}) x 4": (lambda: vis.probability(ref, cur),
+                                                    lambda: o_vis.probability(ref, cur), 4),
     }
 
 
@@ -123,7 +123,7 @@ def main() -> int:
     for r in rows:
         print(f"| {r['network']} | {r['torch_ms']:.2f} | {r['onnxruntime_ms']:.2f} | "
               f"{r['onnxruntime_ms'] / r['torch_ms']:.2f} | {r['max_abs_diff']:.1e} |")
-    print(f"| frame (the above, visibility x 3) | {total['torch_ms']:.2f} | {total['onnxruntime_ms']:.2f} | "
+    print(f"| frame (the above, visibility x 4) | {total['torch_ms']:.2f} | {total['onnxruntime_ms']:.2f} | "
           f"{total['onnxruntime_ms'] / total['torch_ms']:.2f} | |")
     if args.json:
         with open(args.json, "w") as f:

@@ -6,9 +6,9 @@ training. `found` (`hysteresis` on the query look) steers rollback and re-detect
 visible point is lost below `classifier_threshold`, a hidden one is found again only at
 `refind_threshold`, so that the edge of an occluder does not pass for the point. What is
 reported (`ReportedFlag`) also asks the reporter, a classifier that has seen real changes
-of look (`Networks.reporter`; positions never read it), of the query look and of a recent
-look of the point, K to 2K frames old (`appearance_lag`), so that a slow real change of
-look does not pass for an occluder; a
+of look (`Networks.reporter`; positions never read it), and asks both of the query look and
+of a recent look of the point, K to 2K frames old (`appearance_lag`), so that a slow real
+change of look does not pass for an occluder; a
 hidden point is visible again after `refind_frames` frames in a row consistent and at
 `classifier_threshold`; and a look at `override_threshold` outweighs a failed cycle check
 (`cycle_override`): the check says the match is ambiguous, not that the point is hidden
@@ -71,16 +71,16 @@ class Looks:
     def classify(self, idx: np.ndarray, xy: np.ndarray, image: torch.Tensor, size: tuple[int, int]) -> np.ndarray:
         """(n, 2) probabilities that points idx are visible at xy (n, 2) px: [:, 0] the
         classifier's from their query look (it steers recovery); [:, 1] the reported one, the
-        largest of that, the reporter's from their query look and, with `appearance_lag`,
-        the reporter's from their recent look (either classifier seeing the point is enough:
-        the classifier knows points on instruments, the reporter real changes of look)."""
+        largest of both classifiers' from their query look and, with `appearance_lag`, their
+        recent look (either seeing the point is enough: the classifier knows points on
+        instruments, the reporter real changes of look)."""
         t = torch.from_numpy(idx).to(self.ref.device)
         cur = self.patches(image, xy, size)
         query = seen = self.classifier.probability(self.ref[t], cur)
-        if self.reporter is not self.classifier:
-            seen = torch.maximum(query, self.reporter.probability(self.ref[t], cur))
-        if self.opt.appearance_lag and len(idx):
-            seen = torch.maximum(seen, self.reporter.probability(self.recent[t], cur))
+        nets = [self.classifier] if self.reporter is self.classifier else [self.classifier, self.reporter]
+        looks = [self.ref[t], self.recent[t]] if self.opt.appearance_lag and len(idx) else [self.ref[t]]
+        for net, look in [(n, look) for look in looks for n in nets][1:]:    # the first is `query`
+            seen = torch.maximum(seen, net.probability(look, cur))
         return torch.stack([query, seen], 1).float().cpu().numpy()
 
     @torch.inference_mode()
