@@ -18,8 +18,8 @@ from s3tracker.tracking.s3.options import S3Options
 from s3tracker.tracking.s3.session import S3Session
 from s3tracker.tracking.s3.support_grid import SPARSE_QUERIES, SupportGridSession
 
-DEFAULT_CHECKPOINT, DEFAULT_FINE, DEFAULT_VISIBILITY = PACKAGED["s3net"], PACKAGED["fine"], PACKAGED["visibility"]
-DEFAULT_REPORT = PACKAGED["report"]
+DEFAULT_CHECKPOINT, DEFAULT_FINE, DEFAULT_VISIBILITY, DEFAULT_REPORT = (
+    PACKAGED["s3net"], PACKAGED["fine"], PACKAGED["visibility"], PACKAGED["report"])
 BACKENDS = ("torch", "onnxruntime")
 
 
@@ -52,10 +52,9 @@ class S3Tracker(Tracker):
     report_checkpoint: the classifier of the reported flag (`visible`, `visible_prob`; it
     moves no position; default: the packaged reporter, or with a visibility_checkpoint of
     one's own, that classifier); model, fine_net: networks already in memory instead of the
-    checkpoints. backend "onnxruntime":
-    the networks run as ONNX graphs on ONNX Runtime's CPU provider (`s3tracker export
-    --onnx`; from the export in folder `onnx`, by default one made now in a temporary
-    folder), the tracking logic unchanged (docs/onnx.md)."""
+    checkpoints. backend "onnxruntime": the networks run as ONNX graphs on ONNX Runtime's CPU
+    provider (`s3tracker export --onnx`; from the export in folder `onnx`, by default one made
+    now in a temporary folder), the tracking logic unchanged (docs/onnx.md)."""
 
     name = "s3"
 

@@ -36,7 +36,8 @@ class Looks:
     `appearance_lag` frames old, `pending` the next one (taken at `pending_t` (N,))."""
 
     def __init__(self, classifier, opt: VisibilityOptions, n: int, reporter=None):
-        self.classifier, self.reporter, self.opt = classifier, reporter or classifier, opt
+        self.classifier, self.opt = classifier, opt
+        self.reporter = reporter if reporter is not None else classifier
         self.ref: torch.Tensor | None = None
         self.recent: torch.Tensor | None = None
         self.pending: torch.Tensor | None = None
