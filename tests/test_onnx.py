@@ -290,3 +290,12 @@ def test_speed_benchmark_prints_every_network(export_dir, tmp_path, monkeypatch,
     rows = json.loads(out.read_text())["rows"]
     assert [r["network"].split()[0] for r in rows] == ["encoder", "pair", "fine", "fine", "visibility"]
     assert all(r["torch_ms"] > 0 and r["onnxruntime_ms"] > 0 and r["max_abs_diff"] <= TOLERANCE for r in rows)
+
+
+def test_a_reporter_that_is_the_classifier_is_loaded_once_on_either_backend(export_dir):
+    from s3tracker.tracking.s3 import S3Tracker
+
+    same = packaged_weights("visibility")
+    onnx = S3Tracker.load(backend="onnxruntime", onnx=export_dir, report_checkpoint=same)
+    assert isinstance(onnx.classifier, OnnxVisibilityNet) and onnx.reporter is None
+    assert S3Tracker.load(report_checkpoint=same).reporter is None

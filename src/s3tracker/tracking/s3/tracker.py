@@ -73,11 +73,13 @@ class S3Tracker(Tracker):
             raise InputError("networks in memory run on backend 'torch' only")
         self.options, self.backend = options, backend
         self.device = torch_device(device)
+        report = report_checkpoint or visibility_checkpoint          # None: the packaged reporter
+        shared = report is not None and Path(report) == Path(visibility_checkpoint or packaged(DEFAULT_VISIBILITY))
         if backend == "onnxruntime":
             if self.device.type != "cpu":
                 raise InputError("backend 'onnxruntime' runs on the CPU: leave the device at cpu")
             model, fine_net, classifier, reporter = _onnx_networks(onnx, checkpoint, fine_checkpoint,
-                                                                   visibility_checkpoint, report_checkpoint)
+                                                                   visibility_checkpoint, report_checkpoint, shared)
         self.model = model.eval() if model is not None else load_model(checkpoint or default_checkpoint(), self.device)
         self.fine = None
         if options.fine_stage.fine:
@@ -98,9 +100,9 @@ class S3Tracker(Tracker):
             path = visibility_checkpoint or installed_weights(DEFAULT_VISIBILITY, "visibility classifier",
                                                               "run without it with S3Options(visibility=False)")
             self.classifier = load_visibility(path, self.device).for_inference()
-            report = report_checkpoint or visibility_checkpoint or installed_weights(
-                DEFAULT_REPORT, "reported flag's classifier", "give one with report_checkpoint")
-            if Path(report) != Path(path):
+            if not shared:
+                report = report or installed_weights(DEFAULT_REPORT, "reported flag's classifier",
+                                                     "give one with report_checkpoint")
                 self.reporter = load_visibility(report, self.device).for_inference()
 
     @classmethod
@@ -136,10 +138,11 @@ def build(checkpoint: str | Path | None = None, *, device: str = "cpu",
                           options=S3Options(**options), backend=backend, onnx=onnx)
 
 
-def _onnx_networks(folder, checkpoint, fine_checkpoint, visibility_checkpoint, report_checkpoint) -> tuple:
+def _onnx_networks(folder, checkpoint, fine_checkpoint, visibility_checkpoint, report_checkpoint, shared) -> tuple:
     """(coarse, fine, classifier, reporter) ONNX Runtime stand-ins from the export in `folder`,
-    checked against the checkpoints; with no folder, an export made now into a temporary
-    folder (removed when the process ends)."""
+    checked against the checkpoints (reporter None where it is `shared` with the classifier, as
+    on torch); with no folder, an export made now into a temporary folder (removed when the
+    process ends)."""
     from s3tracker.model.onnx_runtime import OnnxFineNet, OnnxS3Net, OnnxVisibilityNet
 
     if folder is None:
@@ -155,4 +158,4 @@ def _onnx_networks(folder, checkpoint, fine_checkpoint, visibility_checkpoint, r
         export_onnx(folder, checkpoint, fine_checkpoint, visibility_checkpoint, report_checkpoint)
     return (OnnxS3Net(folder, checkpoint), OnnxFineNet(folder, fine_checkpoint),
             OnnxVisibilityNet(folder, visibility_checkpoint),
-            OnnxVisibilityNet(folder, report_checkpoint or visibility_checkpoint, graph="report"))
+            None if shared else OnnxVisibilityNet(folder, report_checkpoint or visibility_checkpoint, graph="report"))
