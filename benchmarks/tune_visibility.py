@@ -29,7 +29,8 @@ instrument in view at frame 0): each point's own track (`own_track`, on by defau
 its bars (`own_frames`, `own_similarity`, `own_look`, `own_cycle`, `own_beats_track`) on
 either side, a point whose own track won not moving on its own afterwards (`own_moves`),
 keeping a point's own match against its neighbours' motion (`own_after`), and neighbours
-weighed by how alike their moves have been (`motion_tau`, `motion_memory`), scored on the
+weighed by how alike their moves have been (`motion_tau`, `motion_memory`) or their colours
+at their queries (`colour_sigma`), scored on the
 instrument points apart.
 `--sweep support`: neighbour support off, the velocity guess, the slip check off or at 2
 samples, and sigma. `--without`: the clips rendered without some nuisances (a diagnosis:
@@ -140,6 +141,9 @@ INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
     ("alike motion, tau 6", "s3", {"motion_tau": 6.0}),
     ("alike motion, tau 4, memory 4", "s3", {"motion_tau": 4.0, "motion_memory": 4}),
     ("alike motion, tau 4, memory 16", "s3", {"motion_tau": 4.0, "motion_memory": 16}),
+    ("alike colour, sigma 5", "s3", {"colour_sigma": 5.0}),
+    ("alike colour, sigma 10", "s3", {"colour_sigma": 10.0}),
+    ("alike colour, sigma 20", "s3", {"colour_sigma": 20.0}),
     ("no own track (the defaults before 2026-12-20)", "s3", {"own_track": False}),
     ("own track at any similarity, 1 frame", "s3", {"own_similarity": -1.0, "own_frames": 1}),
     ("own track, 1 frame", "s3", {"own_frames": 1}),

@@ -11,7 +11,7 @@ from s3tracker.tracking.s3.frame import low_pass
 from s3tracker.tracking.s3.groups import RedetectOptions, RollbackOptions, SupportOptions, VisibilityOptions
 from s3tracker.tracking.s3.recover.redetect import REDETECT_MIN_POINTS, Redetection
 from s3tracker.tracking.s3.recover.rollback import Anchors
-from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, OwnTracks, carried, has_support
+from s3tracker.tracking.s3.support import Affinity, OwnMotion, OwnTracks, carried, has_support, query_chroma
 from s3tracker.tracking.s3.verify import ReportedFlag, hysteresis
 
 from conftest import texture
@@ -126,7 +126,7 @@ def test_a_refused_match_starts_an_own_track_that_ends_where_the_track_agrees_wi
 
 
 def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():
-    alike = MotionAffinity(6, SupportOptions(motion_tau=1.0, motion_memory=4))
+    alike = Affinity(6, SupportOptions(motion_tau=1.0, motion_memory=4))
     idx = np.arange(6)
     assert np.array_equal(alike.weights(idx, idx), np.ones((6, 6)))
     move = np.array([[3.0, 0]] * 3 + [[0.0, 0]] * 3, np.float32)    # points 0-2 move alike, 3-5 otherwise
@@ -134,16 +134,33 @@ def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():
         alike.update(idx, move, sample_px=1.0)
     w = alike.weights(idx, idx)
     assert w[0, 1] == 1.0 and w[0, 3] < 0.05 and np.allclose(w, w.T)
-    once = MotionAffinity(2, SupportOptions(motion_tau=1.0, motion_memory=4))
+    once = Affinity(2, SupportOptions(motion_tau=1.0, motion_memory=4))
     once.update(np.arange(2), move[2:4], sample_px=1.0)
     assert once.weights(np.arange(2), np.arange(2))[0, 1] > 5 * w[0, 3]   # one different move (a slip) weighs less
     old = np.array([[0.0, 0], [2, 0], [0, 2], [2, 2], [-2, 0], [0, -2]])
     free = carried(old, old + move, np.ones(6, bool), old, 20.0, exclude_self=True)
     kept = carried(old, old + move, np.ones(6, bool), old, 20.0, exclude_self=True, same=w)
     assert free[0, 0] == 0.0 and kept[0, 0] == 3.0      # carried by the many, or by those that moved alike
-    alike.join(np.array([False, False, False, True, False, False]))
+    alike.join(np.array([False, False, False, True, False, False]), np.zeros((8, 8, 3), np.uint8), old[3:4])
     assert alike.weights(idx, idx)[0, 3] == 1.0
-    assert MotionAffinity(3, SupportOptions()).weights(idx, idx) is None           # off by default
+    assert Affinity(3, SupportOptions()).weights(idx, idx) is None           # off by default
+
+
+def test_a_neighbour_of_another_colour_at_its_query_carries_a_point_less():
+    frame = np.zeros((40, 80, 3), np.uint8)
+    frame[:, :40] = (200, 90, 80)                  # pink tissue on the left, grey metal on the right
+    frame[:, 40:] = (150, 150, 155)
+    xy = np.array([[10.0, 20], [20, 20], [30, 20], [50, 20], [60, 20], [70, 20]], np.float32)
+    chroma = query_chroma(frame, xy)
+    assert chroma[0, 0] > 20 and np.abs(chroma[4]).max() < 5                 # a* of pink, metal near grey
+    alike = Affinity(6, SupportOptions(colour_sigma=10.0))
+    alike.join(np.ones(6, bool), frame, xy)
+    w = alike.weights(np.arange(6), np.arange(6))
+    assert w[0, 1] == 1.0 and w[4, 5] == 1.0 and w[0, 4] < 0.01 and np.allclose(w, w.T)
+    move = np.array([[0.0, 0]] * 3 + [[5.0, 0]] * 3, np.float32)              # the metal moves, the tissue not
+    tip = carried(xy, xy + move, np.ones(6, bool), xy, 100.0, exclude_self=True, same=w)
+    assert np.allclose(tip[3:], xy[3:] + [5, 0]) and np.allclose(tip[:3], xy[:3])   # each carried by its own kind
+    assert np.allclose(carried(xy, xy + move, np.ones(6, bool), xy, 100.0, exclude_self=True)[3:], xy[3:])
 
 
 def test_support_means_about_one_neighbour_within_a_sigma():

@@ -127,7 +127,9 @@ class SupportOptions:
     match is refused as a slip before the point moves on its own; 0: never), motion_tau
     (fine samples: a neighbour whose matched moves have differed from the point's by that
     much, root-mean-square over the last `motion_memory` frames, carries it at weight
-    exp(-1/2); 0: by distance only), own_track (a point whose match is refused as a slip
+    exp(-1/2); 0: by distance only), colour_sigma (CIELAB a*b* units: a neighbour whose
+    chroma at its query differs from the point's by that much carries it at weight
+    exp(-1/2), `support.query_chroma`; 0: colour not weighed), own_track (a point whose match is refused as a slip
     keeps following that match on its own, beside its supported track: a candidate for the
     rule, `references`, source "own"), own_moves (a point whose own track won moves on its
     own from there, its matches kept without support or slip check, while they stay
@@ -142,6 +144,7 @@ class SupportOptions:
     own_after: int = 0
     motion_tau: float = 0.0
     motion_memory: int = 8
+    colour_sigma: float = 0.0
     own_track: bool = True
     own_moves: bool = True
     support_grid: int = 8
@@ -151,7 +154,7 @@ class SupportOptions:
         if self.guess not in GUESSES:
             raise InputError(f"guess must be one of {', '.join(GUESSES)}, got {self.guess!r}")
         _require(self, "positive", "support_sigma")
-        _require(self, "at least 0", "slip_threshold", "own_after", "motion_tau", "support_grid")
+        _require(self, "at least 0", "slip_threshold", "own_after", "motion_tau", "colour_sigma", "support_grid")
         _require(self, "at least 1", "motion_memory")
 
 

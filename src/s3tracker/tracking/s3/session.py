@@ -19,7 +19,7 @@ from s3tracker.tracking.s3.recover.redetect import Redetection
 from s3tracker.tracking.s3.recover.rollback import Anchors
 from s3tracker.tracking.s3.references import Candidate, consistent, recovered
 from s3tracker.tracking.s3.refine import FineMatch, FineStage
-from s3tracker.tracking.s3.support import MotionAffinity, OwnMotion, OwnTracks, carried, slipped
+from s3tracker.tracking.s3.support import Affinity, OwnMotion, OwnTracks, carried, slipped
 from s3tracker.tracking.s3.verify import Looks, ReportedFlag, hysteresis
 
 
@@ -43,7 +43,7 @@ class S3Session(OnlineSession):
         self.looks = Looks(nets.classifier, opt.check, n, nets.reporter) if nets.classifier is not None else None
         self.flag = ReportedFlag(n, opt.check)
         self.own = OwnMotion(n, opt.neighbours)
-        self.alike = MotionAffinity(n, opt.neighbours)
+        self.alike = Affinity(n, opt.neighbours)
         self.own_tracks = OwnTracks(n)
         s = opt.neighbours
         self.follows_own = s.own_track and s.support and s.slip_threshold > 0 and self.fine is not None and \
@@ -68,8 +68,9 @@ class S3Session(OnlineSession):
         idx = np.flatnonzero(joining)
         self.anchors.release(joining)
         self.found[joining] = self.tracked[joining] = True
-        for part in (self.flag, self.own, self.alike, self.own_tracks):
+        for part in (self.flag, self.own, self.own_tracks):
             part.join(joining)
+        self.alike.join(joining, frame, self.xy[joining])
         self.velocity[joining] = 0.0
         if self.fine is not None:
             self.fine.join(self.prev.full, idx, self.xy[joining], len(self.queries))

@@ -10,6 +10,7 @@ neighbours, moves on its own while its matches stay sure (`OwnMotion`).
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from s3tracker.tracking.s3.groups import SupportOptions
@@ -35,7 +36,7 @@ def carried(old: np.ndarray, new: np.ndarray, moved_ok: np.ndarray, at: np.ndarr
     points with moved_ok (k,): at + the weighted median (per axis) of their displacements ->
     (m, 2) px; NaN rows without support. `exclude_self`: at is old, and each point is
     carried by the others only; `same` (m, k) bool or float: the pairs allowed to carry, or
-    a factor on each pair's weight (`MotionAffinity.weights`; all at 1 by default)."""
+    a factor on each pair's weight (`Affinity.weights`; all at 1 by default)."""
     out = np.full_like(at, np.nan)
     if not moved_ok.any():
         return out
@@ -59,7 +60,7 @@ def slipped(old: np.ndarray, new: np.ndarray, on: np.ndarray, direct: np.ndarray
             ) -> tuple[np.ndarray, np.ndarray]:
     """Points moved old -> new (n, 2) px (on (n,): still on the frame; direct (n,): the
     position is the direct match from the query frame; start (n, 2) px, query_t (n,): their
-    queries; alike (n, n): `MotionAffinity.weights`, or None) -> (slipped (n,), where their
+    queries; alike (n, n): `Affinity.weights`, or None) -> (slipped (n,), where their
     neighbours' moves carry them (n, 2) px). A point slips when its move leaves its
     neighbours' by more than `limit` px, unless its position is a direct match that agrees as
     closely with its neighbours' motion since their query frame (the same frame as its own):
@@ -113,28 +114,53 @@ class OwnMotion:
         return own
 
 
-class MotionAffinity:
-    """How alike the points' own moves have been (`motion_tau` > 0), so that a neighbour
-    that moves otherwise (the tissue under an instrument's tip) carries a point less: d (N,
-    N), each pair's moving average (over about `motion_memory` frames) of the squared
-    difference of their matched moves on a frame, in fine samples^2; the weight factor is
-    exp(-d / 2 tau^2). Off (`motion_tau` 0): every factor 1."""
+def query_chroma(frame: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """frame (H, W, 3) uint8 RGB; points xy (n, 2) px -> (n, 2) float32: the CIELAB a*, b*
+    of the mean colour of a window around each point (half-width 1 % of the frame's width,
+    at least 2 px): what the point is made of (grey or black metal near 0, tissue red and
+    yellow), not its shading (L* is left out)."""
+    h, w = frame.shape[:2]
+    r = max(2, round(0.01 * w))
+    mean = cv2.blur(np.ascontiguousarray(frame).astype(np.float32) / 255.0, (2 * r + 1, 2 * r + 1))
+    at = np.clip(np.round(xy).astype(int), 0, [w - 1, h - 1])
+    lab = cv2.cvtColor(mean[at[:, 1], at[:, 0]][None], cv2.COLOR_RGB2Lab)[0]
+    return lab[:, 1:].astype(np.float32)
+
+
+class Affinity:
+    """How alike two points are, as a factor on a neighbour's weight (1 where off):
+    - in motion (`motion_tau` > 0), so that a neighbour that moves otherwise (the tissue under
+      an instrument's tip) carries a point less: d (N, N), each pair's moving average (over
+      about `motion_memory` frames) of the squared difference of their matched moves on a
+      frame, in fine samples^2; factor exp(-d / 2 tau^2);
+    - in colour at their queries (`colour_sigma` > 0), so that a point clicked on a grey
+      instrument is carried by other points on metal, not by the pink tissue around it:
+      chroma (N, 2), `query_chroma`; factor exp(-|c_i - c_j|^2 / 2 sigma^2)."""
 
     def __init__(self, n: int, opt: SupportOptions):
         self.opt = opt
         self.d = np.zeros((n, n), np.float32) if opt.motion_tau > 0 else None
+        self.chroma = np.zeros((n, 2), np.float32) if opt.colour_sigma > 0 else None
 
-    def join(self, joining: np.ndarray) -> None:
+    def join(self, joining: np.ndarray, frame: np.ndarray, xy: np.ndarray) -> None:
+        """Points `joining` (N,) bool start at xy (k, 2) px of their query frame (H, W, 3) uint8."""
         if self.d is not None:
             self.d[joining] = 0.0
             self.d[:, joining] = 0.0
+        if self.chroma is not None:
+            self.chroma[joining] = query_chroma(frame, xy)
 
     def weights(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray | None:
         """(len(rows), len(cols)) weight factors of the points cols carrying the points rows
-        (indices), or None when off."""
-        if self.d is None:
-            return None
-        return np.exp(-self.d[np.ix_(rows, cols)] / (2 * self.opt.motion_tau ** 2))
+        (indices), or None when both parts are off."""
+        out = None
+        if self.d is not None:
+            out = np.exp(-self.d[np.ix_(rows, cols)] / (2 * self.opt.motion_tau ** 2))
+        if self.chroma is not None:
+            sq = ((self.chroma[rows, None] - self.chroma[None, cols]) ** 2).sum(-1)
+            colour = np.exp(-sq / (2 * self.opt.colour_sigma ** 2))
+            out = colour if out is None else out * colour
+        return out
 
     def update(self, idx: np.ndarray, move: np.ndarray, sample_px: float) -> None:
         """Points idx (n,) matched with moves (n, 2) px on this frame."""
