@@ -126,7 +126,7 @@ def test_a_refused_match_starts_an_own_track_that_ends_where_the_track_agrees_wi
 
 
 def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():
-    alike = Affinity(6, SupportOptions(motion_tau=1.0, motion_memory=4))
+    alike = Affinity(6, SupportOptions(motion_tau=1.0, motion_memory=4, colour_sigma=0.0))
     idx = np.arange(6)
     assert np.array_equal(alike.weights(idx, idx), np.ones((6, 6)))
     move = np.array([[3.0, 0]] * 3 + [[0.0, 0]] * 3, np.float32)    # points 0-2 move alike, 3-5 otherwise
@@ -134,7 +134,7 @@ def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():
         alike.update(idx, move, sample_px=1.0)
     w = alike.weights(idx, idx)
     assert w[0, 1] == 1.0 and w[0, 3] < 0.05 and np.allclose(w, w.T)
-    once = Affinity(2, SupportOptions(motion_tau=1.0, motion_memory=4))
+    once = Affinity(2, SupportOptions(motion_tau=1.0, motion_memory=4, colour_sigma=0.0))
     once.update(np.arange(2), move[2:4], sample_px=1.0)
     assert once.weights(np.arange(2), np.arange(2))[0, 1] > 5 * w[0, 3]   # one different move (a slip) weighs less
     old = np.array([[0.0, 0], [2, 0], [0, 2], [2, 2], [-2, 0], [0, -2]])
@@ -143,7 +143,7 @@ def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():
     assert free[0, 0] == 0.0 and kept[0, 0] == 3.0      # carried by the many, or by those that moved alike
     alike.join(np.array([False, False, False, True, False, False]), np.zeros((8, 8, 3), np.uint8), old[3:4])
     assert alike.weights(idx, idx)[0, 3] == 1.0
-    assert Affinity(3, SupportOptions()).weights(idx, idx) is None           # off by default
+    assert Affinity(3, SupportOptions(colour_sigma=0.0)).weights(idx, idx) is None     # both parts off
 
 
 def test_a_neighbour_of_another_colour_at_its_query_carries_a_point_less():

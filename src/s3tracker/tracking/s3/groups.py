@@ -129,13 +129,14 @@ class SupportOptions:
     much, root-mean-square over the last `motion_memory` frames, carries it at weight
     exp(-1/2); 0: by distance only), colour_sigma (CIELAB a*b* units: a neighbour whose
     chroma at its query differs from the point's by that much carries it at weight
-    exp(-1/2), `support.query_chroma`; 0: colour not weighed), own_track (a point whose match is refused as a slip
-    keeps following that match on its own, beside its supported track: a candidate for the
-    rule, `references`, source "own"), own_moves (a point whose own track won moves on its
-    own from there, its matches kept without support or slip check, while they stay
-    consistent and at `classifier_threshold`), support_grid (G > 0: for fewer than
-    `SPARSE_QUERIES` queries, a G-wide grid of support points added at the first frame,
-    tracked beside them and not reported, `support_grid.py`; 0: never)."""
+    exp(-1/2), `support.query_chroma`; 0: colour not weighed), own_track (a point whose
+    match is refused as a slip keeps following that match on its own, beside its
+    supported track: a candidate for the rule, `references`, source "own"), own_moves (a
+    point whose own track won moves on its own from there, its matches kept without
+    support or slip check, while they stay consistent and at `classifier_threshold`),
+    support_grid (G > 0: for fewer than `SPARSE_QUERIES` queries, a G-wide grid of support
+    points added at the first frame, tracked beside them and not reported,
+    `support_grid.py`; 0: never)."""
 
     support: bool = True
     support_sigma: float = 0.2
@@ -144,7 +145,7 @@ class SupportOptions:
     own_after: int = 0
     motion_tau: float = 0.0
     motion_memory: int = 8
-    colour_sigma: float = 0.0
+    colour_sigma: float = 10.0
     own_track: bool = True
     own_moves: bool = True
     support_grid: int = 8
