@@ -142,7 +142,7 @@ INSTRUMENT_SETTINGS: list[tuple[str, str, dict]] = [
     ("alike motion, tau 4, memory 4", "s3", {"motion_tau": 4.0, "motion_memory": 4}),
     ("alike motion, tau 4, memory 16", "s3", {"motion_tau": 4.0, "motion_memory": 16}),
     ("alike colour, sigma 5", "s3", {"colour_sigma": 5.0}),
-    ("support by distance and motion only (the defaults before 2026-12-25)", "s3", {"colour_sigma": 0.0}),
+    ("alike colour, sigma 10", "s3", {"colour_sigma": 10.0}),
     ("alike colour, sigma 20", "s3", {"colour_sigma": 20.0}),
     ("no own track (the defaults before 2026-12-20)", "s3", {"own_track": False}),
     ("own track at any similarity, 1 frame", "s3", {"own_similarity": -1.0, "own_frames": 1}),

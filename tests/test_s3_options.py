@@ -14,7 +14,7 @@ from s3tracker.tracking.s3.options import DEFAULTS, FLAT, GROUPS
 
 def test_every_flat_keyword_belongs_to_exactly_one_group():
     names = [f.name for cls in GROUPS.values() for f in fields(cls)]
-    assert len(names) == len(set(names)) == len(FLAT) == 48
+    assert len(names) == len(set(names)) == len(FLAT) == 49
     assert set(S3Options().flat()) == set(FLAT) and S3Options().flat() == DEFAULTS
 
 

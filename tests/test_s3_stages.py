@@ -143,7 +143,7 @@ def test_a_neighbour_that_keeps_moving_otherwise_carries_a_point_less():
     assert free[0, 0] == 0.0 and kept[0, 0] == 3.0      # carried by the many, or by those that moved alike
     alike.join(np.array([False, False, False, True, False, False]), np.zeros((8, 8, 3), np.uint8), old[3:4])
     assert alike.weights(idx, idx)[0, 3] == 1.0
-    assert Affinity(3, SupportOptions(colour_sigma=0.0)).weights(idx, idx) is None     # both parts off
+    assert Affinity(3, SupportOptions()).weights(idx, idx) is None           # off by default
 
 
 def test_a_neighbour_of_another_colour_at_its_query_carries_a_point_less():

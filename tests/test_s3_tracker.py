@@ -429,10 +429,11 @@ def _instrument_error(seed: int, frames: int):
     return error
 
 
-def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_own_after_or_its_own_track():
+def test_a_point_on_an_instrument_keeps_its_own_matches_by_alike_motion_or_colour_own_after_or_its_own_track():
     error = _instrument_error(905, 16)
     dragged = error(own_track=False)                              # by distance alone the tissue drags them
     assert error(own_track=False, motion_tau=2.5) < dragged / 2
+    assert error(own_track=False, colour_sigma=10.0) < dragged / 2  # carried by the other points on metal
     assert error(own_track=False, own_after=2) < min(dragged / 2, 5)
     assert error() < min(dragged / 2, 5)                          # the default: each keeps its own track
 

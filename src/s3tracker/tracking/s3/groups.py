@@ -145,7 +145,7 @@ class SupportOptions:
     own_after: int = 0
     motion_tau: float = 0.0
     motion_memory: int = 8
-    colour_sigma: float = 10.0
+    colour_sigma: float = 0.0
     own_track: bool = True
     own_moves: bool = True
     support_grid: int = 8
