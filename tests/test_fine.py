@@ -26,6 +26,19 @@ def test_shapes_and_unit_descriptors():
     assert sample_descriptors(f, torch.zeros(3, 2)).shape == (3, 16)
 
 
+def test_windows_run_in_batches_give_the_features_of_one_call(monkeypatch):
+    import s3tracker.model.fine as fine
+
+    matcher = FineMatcher(FineNet(FineConfig(channels=(8, 8, 8, 8, 8), dim=16)))
+    frame, centres = torch.rand(1, 3, 60, 80), torch.rand(11, 2) * torch.tensor([80.0, 60.0])
+    monkeypatch.setattr(fine, "WINDOWS_PER_CALL", 3)                  # 11 windows in four calls
+    batched = matcher.features(frame, centres, 4)
+    monkeypatch.setattr(fine, "WINDOWS_PER_CALL", 1000)
+    assert batched.shape == (11, 16, 9, 9)
+    assert torch.allclose(batched, matcher.features(frame, centres, 4), atol=1e-6)
+    assert matcher.features(frame, centres[:0], 4).shape == (0, 16, 9, 9)
+
+
 def test_patches_are_centred_on_their_points():
     frame = torch.zeros(1, 3, 40, 50)
     frame[0, :, 17, 23] = 1.0

@@ -74,6 +74,11 @@ half-width): patches are sampled this much larger than the window they serve."""
 
 _MEAN, _STD = 0.45, 0.25
 
+WINDOWS_PER_CALL = 32
+"""Windows a network call takes at most: the same features (bitwise on this CPU), and a
+32-window batch's activations (about 5 MB a layer) stay in cache where a 30x30 grid's 900
+windows at once (140 MB a layer) do not: 900 windows 800 -> 318 ms (2026-12-25)."""
+
 
 class FineNet(nn.Module):
     """Patches (B, 3, H, W) float in [0, 1] -> unit descriptors (B, dim, H, W), one per sample."""
@@ -181,8 +186,9 @@ class FineMatcher:
         `self.step`, the training scale)."""
         s = 2 * radius + 1
         patches = extract_patches(frame, centres, s + 2 * MARGIN, step or self.step(frame.shape[-1]))
-        feats = self.net(patches.contiguous(memory_format=torch.channels_last))    # ~1.8x faster on CPU
-        return feats[..., MARGIN:MARGIN + s, MARGIN:MARGIN + s].contiguous()
+        return torch.cat([self.net(p.contiguous(memory_format=torch.channels_last))    # ~1.8x faster on CPU
+                          [..., MARGIN:MARGIN + s, MARGIN:MARGIN + s] for p in patches.split(WINDOWS_PER_CALL)]
+                         ).contiguous()
 
     def reference(self, frame: torch.Tensor, xy: torch.Tensor) -> Reference:
         """References for points at xy (n, 2) px of `frame` (1, 3, H, W)."""
