@@ -188,7 +188,7 @@ class FineMatcher:
         patches = extract_patches(frame, centres, s + 2 * MARGIN, step or self.step(frame.shape[-1]))
         return torch.cat([self.net(p.contiguous(memory_format=torch.channels_last))    # ~1.8x faster on CPU
                           [..., MARGIN:MARGIN + s, MARGIN:MARGIN + s] for p in patches.split(WINDOWS_PER_CALL)]
-                         ).contiguous()
+                         ).contiguous()     # cat keeps channels_last; the readouts read the default layout
 
     def reference(self, frame: torch.Tensor, xy: torch.Tensor) -> Reference:
         """References for points at xy (n, 2) px of `frame` (1, 3, H, W)."""
